@@ -1,0 +1,97 @@
+"""Exception types of evvpr.
+
+Every error raised on bad input is one of these. The message names the file (when
+there is one), the byte offset or event index where the problem was found, what was
+expected and what was found, so a user can locate the fault without a debugger.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = [
+    "EvvprError",
+    "EventFormatError",
+    "EventOrderError",
+    "SensorSizeError",
+    "PolarityError",
+    "DestinationExistsError",
+    "RegistryError",
+]
+
+
+class EvvprError(Exception):
+    """Base class of every evvpr error.
+
+    Parameters
+    ----------
+    message
+        What was expected and what was found.
+    path
+        File the problem was found in, if any.
+    offset
+        Byte offset in ``path`` of the problem, if known.
+    index
+        Event (or record) index of the problem, if known.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        path: str | os.PathLike[str] | None = None,
+        offset: int | None = None,
+        index: int | None = None,
+    ) -> None:
+        self.message = message
+        self.path = None if path is None else os.fspath(path)
+        self.offset = offset
+        self.index = index
+        super().__init__(self._format())
+
+    def _format(self) -> str:
+        where = []
+        if self.path is not None:
+            where.append(self.path)
+        if self.offset is not None:
+            where.append(f"byte offset {self.offset}")
+        if self.index is not None:
+            where.append(f"event {self.index}")
+        return ": ".join([*where, self.message])
+
+    def __reduce__(self):  # keep keyword fields through pickling (multiprocessing)
+        return (
+            _rebuild,
+            (type(self), self.message, self.path, self.offset, self.index),
+        )
+
+
+def _rebuild(cls, message, path, offset, index):
+    return cls(message, path=path, offset=offset, index=index)
+
+
+class EventFormatError(EvvprError, ValueError):
+    """A file is not of the format it claims: bad magic, header, packet or truncation."""
+
+
+class EventOrderError(EvvprError, ValueError):
+    """Timestamps go backwards."""
+
+
+class SensorSizeError(EvvprError, ValueError):
+    """The sensor size is missing, or a coordinate lies outside it."""
+
+
+class PolarityError(EvvprError, ValueError):
+    """A polarity is neither OFF nor ON."""
+
+
+class DestinationExistsError(EvvprError, FileExistsError):
+    """The output file exists and overwriting was not asked for."""
+
+
+class RegistryError(EvvprError, KeyError):
+    """A plug-in name is unknown or registered twice."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return self._format()

@@ -1,0 +1,19 @@
+"""Reading and writing event recordings.
+
+Every reader registers itself in :data:`FORMATS`; :func:`open_source` opens any of
+them and :func:`read` loads one whole.
+"""
+
+from evvpr.io import h5  # noqa: F401  (registers the native format)
+from evvpr.io.formats import FORMATS, FormatSpec, detect_format, open_source
+from evvpr.io.source import Chunk, Frames, Gps, Imu, Recording, Source, Triggers, gather
+
+__all__ = [
+    "FORMATS", "FormatSpec", "detect_format", "open_source", "read",
+    "Chunk", "Frames", "Gps", "Imu", "Recording", "Source", "Triggers", "gather",
+]
+
+
+def read(path, *, format=None, size=None) -> Recording:
+    """Load a whole recording of any registered format into memory."""
+    return gather(open_source(path, format=format, size=size))

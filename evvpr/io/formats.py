@@ -1,0 +1,98 @@
+"""Registry of recording formats and the function that opens any of them.
+
+Each reader module registers a :class:`FormatSpec` next to its ``open`` function.
+:func:`open_source` picks the format by content (magic bytes or HDF5 structure)
+and falls back to the file suffix.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from evvpr.errors import EventFormatError
+from evvpr.events import SensorSize
+from evvpr.io.source import Source
+from evvpr.registry import Registry
+
+__all__ = ["FormatSpec", "FORMATS", "open_source", "detect_format", "HEAD_BYTES"]
+
+#: Bytes of the file start handed to each :attr:`FormatSpec.sniff`.
+HEAD_BYTES = 4096
+
+
+@dataclass(frozen=True)
+class FormatSpec:
+    """A readable recording format.
+
+    Parameters
+    ----------
+    name
+        Registry key, also the value of ``evvpr convert --format``.
+    description
+        One line for ``--help``.
+    suffixes
+        File name endings (lower case, with the dot) used when sniffing is undecided.
+    open
+        ``open(path, *, size=None) -> Source``; ``size`` overrides or supplies the
+        sensor size.
+    sniff
+        ``sniff(path, head) -> bool``: whether the file (whose first
+        :data:`HEAD_BYTES` bytes are ``head``) is of this format.
+    """
+
+    name: str
+    description: str
+    suffixes: tuple[str, ...]
+    open: Callable[..., Source]
+    sniff: Callable[[Path, bytes], bool] | None = None
+
+
+FORMATS: Registry[FormatSpec] = Registry("format", entry_point_group="evvpr.formats")
+
+
+def detect_format(path: str | os.PathLike[str]) -> FormatSpec:
+    """The format of ``path``, from its content first and its suffix second."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        head = f.read(HEAD_BYTES)
+    if not head:
+        raise EventFormatError("the file is empty (0 bytes)", path=path)
+    for spec in FORMATS:
+        if spec.sniff is not None and spec.sniff(path, head):
+            return spec
+    name = path.name.lower()
+    for spec in FORMATS:
+        if any(name.endswith(suffix) for suffix in spec.suffixes):
+            return spec
+    raise EventFormatError(
+        f"unrecognised format (first bytes {head[:16]!r}); give one of: {', '.join(FORMATS.names())}",
+        path=path,
+    )
+
+
+def open_source(
+    path: str | os.PathLike[str], *, format: str | None = None, size: SensorSize | None = None
+) -> Source:
+    """Open a recording of any registered format.
+
+    Parameters
+    ----------
+    path
+        The recording.
+    format
+        Registry name; detected from the content when omitted.
+    size
+        Sensor size, for files whose header lacks it (or to override it).
+    """
+    path = Path(path)
+    spec = FORMATS.get(format) if format else detect_format(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise EventFormatError("the file is empty (0 bytes)", path=path)
+    return spec.open(path, size=size)

@@ -1,0 +1,643 @@
+"""The native HDF5 event store (DSEC-compatible).
+
+Layout (``layout_version`` 1)::
+
+    /events/t      uint32 or int64, microseconds since /t_offset
+    /events/x, /y  uint16
+    /events/p      uint8 (0 = OFF, 1 = ON)
+    /ms_to_idx     uint64, ms_to_idx[m] = index of the first event with t >= 1000 m
+    /t_offset      int64 scalar, microseconds
+    /frames/t_us   int64, /frames/data uint8 (N, H, W[, 3])       optional
+    /imu/t_us, /imu/accel_mps2 (N, 3), /imu/gyro_rads (N, 3)       optional
+    /triggers/t_us, /triggers/source                               optional
+    /gps/t_us, lat_deg, lon_deg, easting_m, northing_m, attr utm_zone  optional
+    root attributes: height, width, sensor, source_file, evvpr_version, layout_version
+
+``/ms_to_idx`` and ``/t_offset`` sit at the root, where DSEC puts them, so DSEC's
+own ``EventSlicer`` reads evvpr files; the reader also accepts them under
+``/events``. Files written by DSEC tools (Blosc-compressed) read through hdf5plugin.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import hdf5plugin  # noqa: F401  (registers Blosc and other filters with h5py)
+import numpy as np
+
+from evvpr import __version__
+from evvpr.errors import DestinationExistsError, EventFormatError, EventOrderError, SensorSizeError
+from evvpr.events import Events, SensorSize
+from evvpr.io.formats import FORMATS, FormatSpec
+from evvpr.io.source import Chunk, Frames, Gps, Imu, Recording, Source, Triggers
+
+__all__ = ["LAYOUT_VERSION", "H5Options", "H5Writer", "H5Reader", "H5Info", "write", "open_h5"]
+
+LAYOUT_VERSION = 1
+_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+_POLARITY = np.array([-1, 1], dtype=np.int8)
+
+
+@dataclass(frozen=True)
+class H5Options:
+    """How events are stored.
+
+    Parameters
+    ----------
+    compression
+        ``"blosc"`` (default: Blosc LZ4 with byte shuffle through hdf5plugin, as DSEC
+        uses Blosc; measured 2.5x faster to write and 4x faster to read than lzf, and
+        smaller), ``"lzf"`` or ``"gzip"`` (readable by plain h5py), or ``None``.
+    chunk_events
+        Events per HDF5 chunk. Smaller chunks make window look-ups cheaper, larger
+        ones make sequential reads faster.
+    time_dtype
+        ``"int64"`` (any duration) or ``"uint32"`` (DSEC's dtype, up to 71 minutes).
+    flush_events
+        Events buffered before a write; bounds the writer's memory.
+    """
+
+    compression: str | None = "blosc"
+    chunk_events: int = 1 << 16
+    time_dtype: str = "int64"
+    flush_events: int = 1 << 20
+
+    def __post_init__(self) -> None:
+        if self.compression not in ("lzf", "gzip", "blosc", None):
+            raise ValueError(f"compression must be lzf, gzip, blosc or None, found {self.compression!r}")
+        if self.time_dtype not in ("int64", "uint32"):
+            raise ValueError(f"time_dtype must be int64 or uint32, found {self.time_dtype!r}")
+        if self.chunk_events < 1 or self.flush_events < self.chunk_events:
+            raise ValueError("need 1 <= chunk_events <= flush_events")
+
+    def filter_kwargs(self) -> dict[str, Any]:
+        if self.compression == "blosc":
+            return dict(hdf5plugin.Blosc(cname="lz4", clevel=5, shuffle=hdf5plugin.Blosc.SHUFFLE))
+        if self.compression == "gzip":
+            return {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+        if self.compression == "lzf":
+            return {"compression": "lzf"}
+        return {}
+
+
+def _temporary_sibling(path: Path) -> Path:
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.close(fd)
+    return Path(name)
+
+
+def _commit(tmp: Path, dst: Path, overwrite: bool) -> None:
+    """Move a finished temporary file to ``dst`` atomically."""
+    if overwrite:
+        os.replace(tmp, dst)
+        return
+    try:
+        os.link(tmp, dst)  # fails if dst appeared meanwhile: never clobbers
+    except FileExistsError:
+        tmp.unlink(missing_ok=True)
+        raise DestinationExistsError("exists; pass overwrite=True (--overwrite) to replace it", path=dst) from None
+    except OSError:  # file systems without hard links
+        if dst.exists():
+            tmp.unlink(missing_ok=True)
+            raise DestinationExistsError("exists; pass overwrite=True (--overwrite) to replace it", path=dst) from None
+        os.replace(tmp, dst)
+        return
+    tmp.unlink()
+
+
+class H5Writer:
+    """Stream events and side streams into a new HDF5 file.
+
+    The file is written to a temporary name in the destination's folder and renamed
+    to ``path`` when the writer closes without error; on any exception the temporary
+    file is removed and ``path`` is untouched. Use as a context manager.
+
+    Parameters
+    ----------
+    path
+        Destination.
+    size
+        Sensor size.
+    sensor, source_file
+        Stored as root attributes.
+    t_offset_us
+        Time subtracted from event timestamps on disk (DSEC's ``t_offset``); by
+        default the first event's time.
+    overwrite
+        Replace ``path`` if it exists; otherwise an existing ``path`` raises
+        :class:`DestinationExistsError` before anything is written.
+    options
+        Storage settings.
+    attrs
+        Further root attributes (str, int, float).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        size: SensorSize,
+        *,
+        sensor: str = "",
+        source_file: str = "",
+        t_offset_us: int | None = None,
+        overwrite: bool = False,
+        options: H5Options = H5Options(),
+        attrs: dict[str, Any] | None = None,
+    ) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise DestinationExistsError("exists; pass overwrite=True (--overwrite) to replace it", path=self.path)
+        if not self.path.parent.is_dir():
+            raise FileNotFoundError(f"{self.path.parent}: output folder does not exist")
+        self.size = size
+        self.options = options
+        self._overwrite = overwrite
+        self._t_offset = t_offset_us
+        self._tmp = _temporary_sibling(self.path)
+        self._file = h5py.File(self._tmp, "w")
+        root = self._file.attrs
+        root.update(
+            {
+                "height": size.height,
+                "width": size.width,
+                "sensor": sensor,
+                "source_file": source_file,
+                "evvpr_version": __version__,
+                "layout_version": LAYOUT_VERSION,
+            }
+        )
+        root.update(attrs or {})
+        group = self._file.create_group("events")
+        chunk = (options.chunk_events,)
+        kw = options.filter_kwargs()
+        self._ev = {
+            "t": group.create_dataset("t", (0,), options.time_dtype, chunks=chunk, maxshape=(None,), **kw),
+            "x": group.create_dataset("x", (0,), np.uint16, chunks=chunk, maxshape=(None,), **kw),
+            "y": group.create_dataset("y", (0,), np.uint16, chunks=chunk, maxshape=(None,), **kw),
+            "p": group.create_dataset("p", (0,), np.uint8, chunks=chunk, maxshape=(None,), **kw),
+        }
+        self._ms = self._file.create_dataset(
+            "ms_to_idx", (0,), np.uint64, chunks=(1 << 14,), maxshape=(None,)
+        )
+        self._pending: list[Events] = []
+        self._n_pending = 0
+        self.n_events = 0  # events accepted so far (written or pending)
+        self._n_written = 0
+        self._next_ms = 0
+        self._last_t: int | None = None
+        self._side_last: dict[str, int] = {}
+        self._closed = False
+        self.counts = {"frames": 0, "imu": 0, "triggers": 0, "gps": 0}
+        self.n_on = 0
+
+    # --------------------------------------------------------------- appending
+    def append(self, data: Chunk | Events | Recording) -> None:
+        """Append events and/or side streams, each later in time than what came before."""
+        if isinstance(data, Events):
+            data = Chunk(events=data)
+        elif isinstance(data, Recording):
+            data = data.chunk()
+        if data.events is not None:
+            self._append_events(data.events)
+        for name in ("frames", "imu", "triggers", "gps"):
+            value = getattr(data, name)
+            if value is not None and len(value):
+                self._append_side(name, value)
+
+    def _append_events(self, events: Events) -> None:
+        if events.size != self.size:
+            raise SensorSizeError(f"events of sensor {events.size} appended to a {self.size} file", path=self.path)
+        if not len(events):
+            return
+        events.validate(first_index=self.n_events, path=str(self.path))
+        if self._last_t is not None and events.t_us[0] < self._last_t:
+            raise EventOrderError(
+                f"timestamps must not decrease: event {self.n_events - 1} at {self._last_t} us, "
+                f"event {self.n_events} at {events.t_us[0]} us",
+                path=self.path,
+                index=self.n_events,
+            )
+        if self._t_offset is None:
+            self._t_offset = int(events.t_us[0])
+        elif events.t_us[0] < self._t_offset:
+            raise EventOrderError(
+                f"event at {events.t_us[0]} us precedes t_offset {self._t_offset} us",
+                path=self.path,
+                index=self.n_events,
+            )
+        if self.options.time_dtype == "uint32" and events.t_us[-1] - self._t_offset > np.iinfo(np.uint32).max:
+            raise EventFormatError(
+                f"time {events.t_us[-1]} us is beyond uint32 microseconds after t_offset; use time_dtype='int64'",
+                path=self.path,
+                index=self.n_events + len(events) - 1,
+            )
+        self._last_t = int(events.t_us[-1])
+        self.n_on += int(np.count_nonzero(events.p > 0))
+        self.n_events += len(events)
+        self._pending.append(events)
+        self._n_pending += len(events)
+        if self._n_pending >= self.options.flush_events:
+            self._flush(final=False)
+
+    def _flush(self, final: bool) -> None:
+        if not self._pending:
+            return
+        if len(self._pending) == 1:
+            batch = self._pending[0]
+        else:
+            batch = Events(
+                *(np.concatenate([getattr(e, c) for e in self._pending]) for c in ("t_us", "x", "y", "p")),
+                self.size,
+            )
+        n = len(batch) if final else len(batch) - len(batch) % self.options.chunk_events
+        rest = batch[n:]
+        self._pending = [rest] if len(rest) else []
+        self._n_pending = len(rest)
+        if n == 0:
+            return
+        batch = batch[:n]
+        t_rel = batch.t_us - self._t_offset
+        start, stop = self._n_written, self._n_written + n
+        for name, values in (
+            ("t", t_rel),
+            ("x", batch.x),
+            ("y", batch.y),
+            ("p", (batch.p > 0).view(np.uint8)),
+        ):
+            dataset = self._ev[name]
+            dataset.resize((stop,))
+            dataset[start:stop] = values
+        last_ms = int(t_rel[-1]) // 1000
+        if last_ms >= self._next_ms:
+            bounds = np.arange(self._next_ms, last_ms + 1, dtype=np.int64) * 1000
+            self._append_ms(start + np.searchsorted(t_rel, bounds, side="left"))
+            self._next_ms = last_ms + 1
+        self._n_written = stop
+
+    def _append_ms(self, values: np.ndarray) -> None:
+        old = self._ms.shape[0]
+        self._ms.resize((old + len(values),))
+        self._ms[old:] = values.astype(np.uint64)
+
+    def _append_side(self, name: str, value: Frames | Imu | Triggers | Gps) -> None:
+        previous = self._side_last.get(name)
+        if previous is not None and value.t_us[0] < previous:
+            raise EventOrderError(
+                f"{name} timestamps must not decrease: record {self.counts[name]} at {value.t_us[0]} us "
+                f"after {previous} us",
+                path=self.path,
+            )
+        self._side_last[name] = int(value.t_us[-1])
+        group = self._file.require_group(name)
+        columns = {k: v for k, v in vars(value).items() if isinstance(v, np.ndarray)}
+        if isinstance(value, Gps):
+            zone = group.attrs.get("utm_zone")
+            if zone is not None and zone != value.utm_zone:
+                raise EventFormatError(f"GPS zone changes from {zone} to {value.utm_zone}", path=self.path)
+            group.attrs["utm_zone"] = value.utm_zone
+        for key, array in columns.items():
+            if key not in group:
+                kw: dict[str, Any] = {}
+                if array.ndim > 1:  # images: one frame per chunk, compressed
+                    kw = {"chunks": (1, *array.shape[1:]), "compression": "gzip", "compression_opts": 1}
+                group.create_dataset(key, (0, *array.shape[1:]), array.dtype, maxshape=(None, *array.shape[1:]), **kw)
+            dataset = group[key]
+            if dataset.shape[1:] != array.shape[1:]:
+                raise EventFormatError(
+                    f"{name}/{key} records of shape {array.shape[1:]} appended to {dataset.shape[1:]}",
+                    path=self.path,
+                )
+            old = dataset.shape[0]
+            dataset.resize((old + len(array), *array.shape[1:]))
+            dataset[old:] = array
+        self.counts[name] += len(value)
+
+    # ---------------------------------------------------------------- closing
+    def close(self) -> Path:
+        """Finish the index, close the file and move it to :attr:`path`."""
+        if self._closed:
+            return self.path
+        self._flush(final=True)
+        # Final entry: one past the last millisecond, pointing at the end.
+        self._append_ms(np.array([self._n_written]))
+        self._file.create_dataset("t_offset", data=np.int64(self._t_offset or 0))
+        self._file.close()
+        self._closed = True
+        _commit(self._tmp, self.path, self._overwrite)
+        return self.path
+
+    def abort(self) -> None:
+        """Discard everything written; :attr:`path` is left as it was."""
+        if not self._closed:
+            self._closed = True
+            try:
+                self._file.close()
+            finally:
+                self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> H5Writer:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            try:
+                self.close()
+            except BaseException:
+                self.abort()
+                raise
+        else:
+            self.abort()
+
+    def __del__(self) -> None:  # an unclosed writer never leaves its temporary file
+        if not getattr(self, "_closed", True):
+            self.abort()
+
+
+def write(
+    path: str | os.PathLike[str],
+    data: Source | Recording,
+    *,
+    overwrite: bool = False,
+    options: H5Options = H5Options(),
+    progress: Any = None,
+) -> Path:
+    """Write a :class:`Source` (streamed) or a :class:`Recording` to ``path``.
+
+    ``progress``, if given, is called with each chunk after it is written.
+    """
+    if isinstance(data, Recording):
+        size, sensor, source_file, chunks = data.size, data.sensor, data.source_file, iter([data.chunk()])
+    else:
+        size, sensor, source_file, chunks = data.size, data.sensor, os.fspath(data.path), data.chunks()
+    with H5Writer(path, size, sensor=sensor, source_file=source_file, overwrite=overwrite, options=options) as w:
+        for chunk in chunks:
+            w.append(chunk)
+            if progress is not None:
+                progress(chunk)
+    return Path(path)
+
+
+# ======================================================================= reading
+@dataclass(frozen=True)
+class H5Info:
+    """What a file holds, read from its metadata only."""
+
+    path: Path
+    size: SensorSize
+    n_events: int
+    t_first_us: int | None
+    t_last_us: int | None
+    counts: dict[str, int]
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def duration_us(self) -> int:
+        return 0 if self.t_first_us is None else self.t_last_us - self.t_first_us
+
+
+class H5Reader:
+    """Read an evvpr or DSEC events file without loading it.
+
+    Parameters
+    ----------
+    path
+        The file.
+    size
+        Sensor size, needed when the file has no ``height``/``width`` attributes
+        (DSEC's files have none: their event cameras are 480x640).
+    cache_bytes
+        HDF5 chunk cache per dataset.
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], *, size: SensorSize | None = None, cache_bytes: int = 16 << 20
+    ) -> None:
+        self.path = Path(path)
+        try:
+            self._file = h5py.File(self.path, "r", rdcc_nbytes=cache_bytes, rdcc_nslots=10007)
+        except OSError as exc:
+            raise EventFormatError(f"not a readable HDF5 file ({exc})", path=self.path) from None
+        try:
+            self._open(size)
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _open(self, size: SensorSize | None) -> None:
+        f = self._file
+        if "events" not in f or not isinstance(f["events"], h5py.Group):
+            raise EventFormatError("expected a group /events (evvpr or DSEC layout)", path=self.path)
+        group = f["events"]
+        missing = [k for k in ("t", "x", "y", "p") if k not in group]
+        if missing:
+            raise EventFormatError(f"/events lacks datasets {missing}", path=self.path)
+        self._ev = {k: group[k] for k in ("t", "x", "y", "p")}
+        lengths = {k: d.shape[0] for k, d in self._ev.items()}
+        if len(set(lengths.values())) != 1:
+            raise EventFormatError(f"/events datasets differ in length: {lengths}", path=self.path)
+        self.n_events = lengths["t"]
+        offset = self._lookup("t_offset")
+        self._t_offset = 0 if offset is None else int(offset[()] if isinstance(offset, h5py.Dataset) else offset)
+        ms = self._lookup("ms_to_idx")
+        self._ms = ms if isinstance(ms, h5py.Dataset) and ms.ndim == 1 and ms.shape[0] else None
+        if size is None:
+            if "height" not in f.attrs or "width" not in f.attrs:
+                raise SensorSizeError(
+                    "no height/width attributes; give the sensor size (--size HxW; DSEC is 480x640)",
+                    path=self.path,
+                )
+            size = SensorSize(int(f.attrs["height"]), int(f.attrs["width"]))
+        self.size = size
+
+    def _lookup(self, name: str) -> Any:
+        """A dataset or attribute called ``name`` at the root or in /events, or None."""
+        for where in (self._file, self._file["events"]):
+            if name in where:
+                return where[name]
+            if name in where.attrs:
+                return where.attrs[name]
+        return None
+
+    # ------------------------------------------------------------------ info
+    def info(self) -> H5Info:
+        """Metadata: size, counts, first and last timestamps (two single-element reads)."""
+        t_first = t_last = None
+        if self.n_events:
+            t_first = int(self._ev["t"][0]) + self._t_offset
+            t_last = int(self._ev["t"][self.n_events - 1]) + self._t_offset
+        counts = {name: self._file[name]["t_us"].shape[0] if name in self._file else 0
+                  for name in ("frames", "imu", "triggers", "gps")}
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item") else v)
+                 for k, v in self._file.attrs.items()}
+        return H5Info(self.path, self.size, self.n_events, t_first, t_last, counts, attrs)
+
+    @property
+    def t_offset_us(self) -> int:
+        return self._t_offset
+
+    # --------------------------------------------------------------- events
+    def read(self, start: int = 0, stop: int | None = None) -> Events:
+        """Events with indices ``[start, stop)``."""
+        stop = self.n_events if stop is None else min(stop, self.n_events)
+        start = max(0, min(start, stop))
+        t = self._ev["t"][start:stop].astype(np.int64, copy=False)
+        if self._t_offset:
+            t += self._t_offset
+        p = self._ev["p"][start:stop]
+        if p.dtype != np.uint8 or (len(p) and p.max() > 1):
+            p = (p > 0).view(np.uint8)  # DSEC and others may store polarity as bool or int
+        return Events(
+            t,
+            self._ev["x"][start:stop].astype(np.uint16, copy=False),
+            self._ev["y"][start:stop].astype(np.uint16, copy=False),
+            _POLARITY[p],
+            self.size,
+        )
+
+    def index_at(self, t_us: int) -> int:
+        """Index of the first event with ``t >= t_us``: two look-ups in ``ms_to_idx``,
+        then a search within that millisecond."""
+        rel = int(t_us) - self._t_offset
+        if rel <= 0 or self.n_events == 0:
+            return 0
+        if self._ms is None:
+            return self._bisect(rel, 0, self.n_events)
+        ms = rel // 1000
+        n_ms = self._ms.shape[0]
+        if ms >= n_ms:
+            return self.n_events
+        bounds = self._ms[ms : ms + 2]
+        lo = int(bounds[0])
+        hi = int(bounds[1]) if len(bounds) > 1 else self.n_events
+        if rel % 1000 == 0 or lo == hi:
+            return lo
+        return lo + int(np.searchsorted(self._ev["t"][lo:hi], rel, side="left"))
+
+    def _bisect(self, rel: int, lo: int, hi: int) -> int:
+        t = self._ev["t"]
+        block = max(1, (t.chunks or (4096,))[0])
+        while hi - lo > block:
+            mid = (lo + hi) // 2
+            if t[mid] < rel:
+                lo = mid + 1
+            else:
+                hi = mid
+        return lo + int(np.searchsorted(t[lo:hi], rel, side="left"))
+
+    def find_window(self, t0_us: int, t1_us: int) -> tuple[int, int]:
+        """Index range ``[i0, i1)`` of the events with ``t0_us <= t < t1_us``."""
+        if t1_us < t0_us:
+            raise ValueError(f"window end {t1_us} us is before its start {t0_us} us")
+        return self.index_at(t0_us), self.index_at(t1_us)
+
+    def window(self, t0_us: int, t1_us: int) -> Events:
+        """Events with ``t0_us <= t < t1_us``."""
+        return self.read(*self.find_window(t0_us, t1_us))
+
+    def iter_events(self, *, n_events: int | None = None, duration_us: int | None = None) -> Iterator[Events]:
+        """Consecutive pieces of ``n_events`` events, or of ``duration_us`` each
+        (windows aligned to the first event; empty windows are yielded as empty)."""
+        if (n_events is None) == (duration_us is None):
+            raise ValueError("give exactly one of n_events and duration_us")
+        if n_events is not None:
+            if n_events < 1:
+                raise ValueError(f"n_events must be positive, found {n_events}")
+            for start in range(0, self.n_events, n_events):
+                yield self.read(start, start + n_events)
+            return
+        if duration_us < 1:
+            raise ValueError(f"duration_us must be positive, found {duration_us}")
+        info = self.info()
+        if not self.n_events:
+            return
+        t0, start = info.t_first_us, 0
+        while start < self.n_events:
+            stop = self.index_at(t0 + duration_us)
+            yield self.read(start, stop)
+            t0, start = t0 + duration_us, stop
+
+    # ---------------------------------------------------------- side streams
+    def _group(self, name: str) -> dict[str, np.ndarray] | None:
+        if name not in self._file:
+            return None
+        group = self._file[name]
+        return {key: group[key][()] for key in group}
+
+    def frames(self) -> Frames | None:
+        g = self._group("frames")
+        return None if g is None else Frames(g["t_us"], g["data"])
+
+    def imu(self) -> Imu | None:
+        g = self._group("imu")
+        return None if g is None else Imu(g["t_us"], g["accel_mps2"], g["gyro_rads"])
+
+    def triggers(self) -> Triggers | None:
+        g = self._group("triggers")
+        return None if g is None else Triggers(g["t_us"], g["source"])
+
+    def gps(self) -> Gps | None:
+        g = self._group("gps")
+        if g is None:
+            return None
+        zone = self._file["gps"].attrs.get("utm_zone", "")
+        return Gps(g["t_us"], g["lat_deg"], g["lon_deg"], g["easting_m"], g["northing_m"], str(zone))
+
+    def recording(self) -> Recording:
+        """Everything in memory."""
+        attrs = self._file.attrs
+        return Recording(
+            self.read(),
+            self.frames(),
+            self.imu(),
+            self.triggers(),
+            self.gps(),
+            sensor=str(attrs.get("sensor", "")),
+            source_file=str(attrs.get("source_file", "")),
+        )
+
+    def source(self, *, n_events: int = 1 << 20) -> Source:
+        """This file as a :class:`Source`: side streams first, then events in pieces."""
+
+        def chunks() -> Iterator[Chunk]:
+            with H5Reader(self.path, size=self.size) as reader:
+                yield Chunk(frames=reader.frames(), imu=reader.imu(), triggers=reader.triggers(), gps=reader.gps())
+                for events in reader.iter_events(n_events=n_events):
+                    yield Chunk(events=events)
+
+        return Source(self.path, self.size, str(self._file.attrs.get("sensor", "")), chunks, "h5")
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> H5Reader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_h5(path: str | os.PathLike[str], *, size: SensorSize | None = None) -> Source:
+    """Open an evvpr or DSEC events file as a :class:`Source`."""
+    with H5Reader(path, size=size) as reader:
+        return reader.source()
+
+
+def _sniff(path: Path, head: bytes) -> bool:
+    if not head.startswith(_HDF5_MAGIC):
+        return False
+    try:
+        with h5py.File(path, "r") as f:
+            return isinstance(f.get("events"), h5py.Group) and "t" in f["events"]
+    except OSError:
+        return False
+
+
+FORMATS.register(
+    FormatSpec("h5", "evvpr or DSEC HDF5 (/events/t, x, y, p)", (".h5", ".hdf5"), open_h5, _sniff)
+)
