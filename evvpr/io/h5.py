@@ -64,7 +64,7 @@ class H5Options:
     """
 
     compression: str | None = "blosc"
-    chunk_events: int = 1 << 16
+    chunk_events: int = 1 << 14
     time_dtype: str = "int64"
     flush_events: int = 1 << 20
 
@@ -89,6 +89,9 @@ class H5Options:
 def _temporary_sibling(path: Path) -> Path:
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(name, 0o666 & ~umask)  # the permissions an ordinary new file would get
     return Path(name)
 
 
@@ -101,11 +104,11 @@ def _commit(tmp: Path, dst: Path, overwrite: bool) -> None:
         os.link(tmp, dst)  # fails if dst appeared meanwhile: never clobbers
     except FileExistsError:
         tmp.unlink(missing_ok=True)
-        raise DestinationExistsError("exists; pass overwrite=True (--overwrite) to replace it", path=dst) from None
+        raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=dst) from None
     except OSError:  # file systems without hard links
         if dst.exists():
             tmp.unlink(missing_ok=True)
-            raise DestinationExistsError("exists; pass overwrite=True (--overwrite) to replace it", path=dst) from None
+            raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=dst) from None
         os.replace(tmp, dst)
         return
     tmp.unlink()
@@ -152,7 +155,7 @@ class H5Writer:
     ) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
-            raise DestinationExistsError("exists; pass overwrite=True (--overwrite) to replace it", path=self.path)
+            raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=self.path)
         if not self.path.parent.is_dir():
             raise FileNotFoundError(f"{self.path.parent}: output folder does not exist")
         self.size = size
@@ -499,6 +502,12 @@ class H5Reader:
             _POLARITY[p],
             self.size,
         )
+
+    def count_by_polarity(self, *, block: int = 1 << 22) -> tuple[int, int]:
+        """``(n_off, n_on)``, reading only the polarity column."""
+        p = self._ev["p"]
+        n_on = sum(int(np.count_nonzero(p[i : i + block])) for i in range(0, self.n_events, block))
+        return self.n_events - n_on, n_on
 
     def index_at(self, t_us: int) -> int:
         """Index of the first event with ``t >= t_us``: two look-ups in ``ms_to_idx``,

@@ -1,0 +1,159 @@
+"""The evvpr command line: ``evvpr SUBCOMMAND ...``.
+
+Each subcommand turns its arguments into plain values and calls one library
+function. Errors print one line and exit with status 1 (``--debug`` shows the
+traceback); choices such as ``--format`` come from the registries.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+from evvpr import __version__
+from evvpr.errors import EvvprError
+
+__all__ = ["main", "build_parser"]
+
+
+# ------------------------------------------------------------------- helpers
+def _size(text: str):
+    from evvpr.events import SensorSize
+
+    try:
+        return SensorSize.parse(text)
+    except EvvprError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+@contextmanager
+def _progress(label: str) -> Iterator[Callable | None]:
+    """A live event counter on a terminal; nothing when stderr is piped."""
+    if not sys.stderr.isatty():
+        yield None
+        return
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    columns = (SpinnerColumn(), TextColumn(label), TextColumn("{task.completed:,} events"), TimeElapsedColumn())
+    with Progress(*columns, transient=True) as bar:
+        task = bar.add_task(label, total=None)
+
+        def advance(chunk) -> None:
+            if chunk.events is not None:
+                bar.advance(task, len(chunk.events))
+
+        yield advance
+
+
+def _print_summary(summary) -> None:
+    for line in summary.lines():
+        print(line)
+
+
+# --------------------------------------------------------------- subcommands
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from evvpr.io.h5 import H5Options
+    from evvpr.pipeline import convert
+
+    gps = None
+    if args.gps is not None:
+        from evvpr.io.gps import read_nmea
+
+        gps = read_nmea(args.gps, t_offset_us=args.gps_offset_us)
+    with _progress(f"converting {Path(args.input).name}") as progress:
+        summary = convert(
+            args.input,
+            args.output,
+            format=args.format,
+            size=args.size,
+            gps=gps,
+            overwrite=args.overwrite,
+            options=H5Options(compression=None if args.compression == "none" else args.compression),
+            progress=progress,
+        )
+    print(f"wrote {args.output}")
+    _print_summary(summary)
+    return 0
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from evvpr.pipeline import inspect
+
+    with _progress(f"reading {Path(args.file).name}") as progress:
+        summary = inspect(args.file, format=args.format, size=args.size, progress=progress)
+    _print_summary(summary)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from evvpr.pipeline import demo
+
+    for summary in demo(args.outdir, seed=args.seed):
+        _print_summary(summary)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    from evvpr.io import FORMATS
+
+    formats = FORMATS.names()
+    parser = argparse.ArgumentParser(
+        prog="evvpr", description="Event cameras and visual place recognition."
+    )
+    parser.add_argument("--version", action="version", version=f"evvpr {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(title="subcommands", metavar="SUBCOMMAND", required=True)
+
+    def add(name: str, run: Callable[[argparse.Namespace], int], help: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help, description=help)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
+        p.set_defaults(run=run)
+        return p
+
+    def add_input_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--format", choices=formats, help="input format (default: detected from the file)")
+        p.add_argument("--size", type=_size, metavar="HxW", help="sensor size, height first (e.g. 480x640)")
+
+    p = add("convert", _cmd_convert, "convert a recording to the evvpr HDF5 layout")
+    p.add_argument("input", help="recording to read")
+    p.add_argument("output", help="HDF5 file to write")
+    add_input_options(p)
+    p.add_argument("--gps", metavar="FILE.nmea", help="NMEA GPS log to store with the events")
+    p.add_argument("--gps-offset-us", type=int, default=0, metavar="US",
+                   help="added to the GPS times to put them on the recording's clock")
+    p.add_argument("--compression", choices=["blosc", "lzf", "gzip", "none"], default="blosc")
+    p.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
+
+    p = add("info", _cmd_info, "summarise any readable recording")
+    p.add_argument("file")
+    add_input_options(p)
+
+    p = add("demo", _cmd_demo, "run the built-in pipeline on synthetic data")
+    p.add_argument("outdir", nargs="?", default="evvpr_demo", help="output folder (default: ./evvpr_demo)")
+    p.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except KeyboardInterrupt:
+        print("evvpr: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # one line for the user; the traceback with --debug
+        if args.debug:
+            raise
+        message = str(exc) if isinstance(exc, (EvvprError, OSError)) else f"{type(exc).__name__}: {exc}"
+        print(f"evvpr: error: {message}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
