@@ -1,0 +1,95 @@
+"""The command line: help, demo, info, convert, and one-line errors on bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from evvpr.cli import build_parser, main
+from evvpr.io.h5 import H5Reader, H5Writer
+
+from .conftest import make_events
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "evvpr", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_help_lists_every_subcommand():
+    out = run("--help")
+    assert out.returncode == 0
+    names = build_parser()._subparsers._group_actions[0].choices
+    for name in names:
+        assert name in out.stdout
+    assert {"convert", "info", "demo"} <= set(names)
+
+
+def test_demo_writes_and_summarises(tmp_path, capsys):
+    assert main(["demo", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    assert "events: 4,000,000" in out and "size: 260x346" in out
+    with H5Reader(tmp_path / "demo" / "demo.h5") as reader:
+        assert reader.n_events == 4_000_000
+    assert main(["demo", str(tmp_path / "demo")]) == 0  # a second run replaces its own output
+
+
+def test_convert_and_info(tmp_path, capsys):
+    src = tmp_path / "a.h5"
+    events = make_events(5000)
+    with H5Writer(src, events.size) as w:
+        w.append(events)
+    dst = tmp_path / "b.h5"
+    assert main(["convert", str(src), str(dst)]) == 0
+    out = capsys.readouterr().out
+    n_off, n_on = events.count_by_polarity()
+    assert f"events: 5,000 (on {n_on:,}, off {n_off:,})" in out
+    assert f"time: {events.t_us[0]} us to {events.t_us[-1]} us" in out
+    with H5Reader(dst) as reader:
+        assert np.array_equal(reader.read().t_us, events.t_us)
+    assert main(["info", str(dst)]) == 0
+    assert "events: 5,000" in capsys.readouterr().out
+
+
+def test_existing_destination_is_refused_then_overwritten(tmp_path):
+    src = tmp_path / "a.h5"
+    with H5Writer(src, make_events(10).size) as w:
+        w.append(make_events(10))
+    dst = tmp_path / "b.h5"
+    dst.write_bytes(b"keep me")
+    out = run("convert", str(src), str(dst))
+    assert out.returncode == 1
+    assert out.stderr.count("\n") == 1 and "exists" in out.stderr and "Traceback" not in out.stderr
+    assert dst.read_bytes() == b"keep me"
+    assert run("convert", str(src), str(dst), "--overwrite").returncode == 0
+    assert H5Reader(dst).n_events == 10
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [(b"", "empty"), (b"\x00\x01garbage that is no recording", "unrecognised format")],
+)
+def test_bad_input_gives_one_line_error(tmp_path, content, message):
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(content)
+    for args in (("info", str(bad)), ("convert", str(bad), str(tmp_path / "out.h5"))):
+        out = run(*args)
+        assert out.returncode == 1
+        assert out.stderr.startswith("evvpr: error: ") and out.stderr.count("\n") == 1
+        assert message in out.stderr and str(bad) in out.stderr
+    assert not (tmp_path / "out.h5").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.bin"]  # no temporary files left
+
+
+def test_debug_shows_traceback(tmp_path):
+    out = run("--debug", "info", str(tmp_path / "missing.h5"))
+    assert out.returncode != 0 and "Traceback" in out.stderr
+
+
+def test_missing_file_and_bad_size(tmp_path):
+    out = run("info", str(tmp_path / "missing.h5"))
+    assert out.returncode == 1 and "no such file" in out.stderr
+    out = run("info", str(tmp_path / "x.raw"), "--size", "640")
+    assert out.returncode == 2 and "HxW" in out.stderr
