@@ -162,7 +162,18 @@ class H5Writer:
         self.options = options
         self._overwrite = overwrite
         self._t_offset = t_offset_us
+        self._closed = True  # until the file exists, there is nothing to clean up
         self._tmp = _temporary_sibling(self.path)
+        try:
+            self._create(size, sensor, source_file, options, attrs)
+        except BaseException:
+            if getattr(self, "_file", None) is not None:
+                self._file.close()
+            self._tmp.unlink(missing_ok=True)
+            raise
+        self._closed = False
+
+    def _create(self, size, sensor, source_file, options, attrs) -> None:
         self._file = h5py.File(self._tmp, "w")
         root = self._file.attrs
         root.update(
@@ -195,7 +206,6 @@ class H5Writer:
         self._next_ms = 0
         self._last_t: int | None = None
         self._side_last: dict[str, int] = {}
-        self._closed = False
         self.counts = {"frames": 0, "imu": 0, "triggers": 0, "gps": 0}
         self.n_on = 0
 
