@@ -48,6 +48,31 @@ def _progress(label: str) -> Iterator[Callable | None]:
         yield advance
 
 
+@contextmanager
+def _count_progress(label: str) -> Iterator[Callable | None]:
+    """A progress bar fed ``progress(name, done, total)``; nothing when stderr is piped."""
+    if not sys.stderr.isatty():
+        yield None
+        return
+    from rich.progress import Progress
+
+    with Progress(transient=True) as bar:
+        tasks: dict[str, int] = {}
+
+        def advance(name: str, done: int, total: int) -> None:
+            if name not in tasks:
+                tasks[name] = bar.add_task(f"{label} {name}", total=total)
+            bar.update(tasks[name], completed=done)
+
+        yield advance
+
+
+def _reader_options(args: argparse.Namespace) -> dict:
+    """Reader-specific options the user gave (``--camera``, ``--columns``, ...)."""
+    names = ("camera", "columns", "time_unit", "events_topic")
+    return {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
+
+
 def _print_summary(summary) -> None:
     for line in summary.lines():
         print(line)
@@ -62,7 +87,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     if args.gps is not None:
         from evvpr.io.gps import read_nmea
 
-        gps = read_nmea(args.gps, t_offset_us=args.gps_offset_us)
+        gps = read_nmea(args.gps, t_offset_us=args.gps_offset_us, zone=args.utm_zone)
     with _progress(f"converting {Path(args.input).name}") as progress:
         summary = convert(
             args.input,
@@ -73,6 +98,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             options=H5Options(compression=None if args.compression == "none" else args.compression),
             progress=progress,
+            **_reader_options(args),
         )
     print(f"wrote {args.output}")
     _print_summary(summary)
@@ -80,10 +106,10 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from evvpr.pipeline import inspect
+    from evvpr.pipeline import summarise
 
     with _progress(f"reading {Path(args.file).name}") as progress:
-        summary = inspect(args.file, format=args.format, size=args.size, progress=progress)
+        summary = summarise(args.file, format=args.format, size=args.size, progress=progress, **_reader_options(args))
     _print_summary(summary)
     return 0
 
@@ -93,6 +119,20 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     for summary in demo(args.outdir, seed=args.seed):
         _print_summary(summary)
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from sim.scenes import synth
+
+    conditions = args.conditions.split(",") if args.conditions else None
+    with _count_progress("driving") as progress:
+        manifest = synth(args.outdir, size=args.size, seed=args.seed, conditions=conditions,
+                         overwrite=args.overwrite, workers=args.workers, progress=progress)
+    for traverse in manifest.traverses:
+        print(f"{traverse['file']}: {traverse['n_events']:,} events, {traverse['n_frames']} frames, "
+              f"{traverse['n_gps']} GPS fixes")
+    print(f"wrote {Path(args.outdir) / 'manifest.json'} in {manifest.data['runtime_s']:.1f} s")
     return 0
 
 
@@ -117,6 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
     def add_input_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--format", choices=formats, help="input format (default: detected from the file)")
         p.add_argument("--size", type=_size, metavar="HxW", help="sensor size, height first (e.g. 480x640)")
+        p.add_argument("--camera", help="AEDAT 2.0 address layout: dvs128, davis240, davis346, ...")
+        p.add_argument("--columns", help="text/npy column order, e.g. txyp or xytp (default: detected)")
+        p.add_argument("--time-unit", choices=["s", "ms", "us", "ns"], help="text time unit (default: detected)")
+        p.add_argument("--events-topic", help="ROS bag topic of dvs_msgs/EventArray (default: detected)")
 
     p = add("convert", _cmd_convert, "convert a recording to the evvpr HDF5 layout")
     p.add_argument("input", help="recording to read")
@@ -125,12 +169,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gps", metavar="FILE.nmea", help="NMEA GPS log to store with the events")
     p.add_argument("--gps-offset-us", type=int, default=0, metavar="US",
                    help="added to the GPS times to put them on the recording's clock")
+    p.add_argument("--utm-zone", metavar="ZONE", help="UTM zone for all fixes, e.g. 56J (default: the first fix's)")
     p.add_argument("--compression", choices=["blosc", "lzf", "gzip", "none"], default="blosc")
     p.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
 
     p = add("info", _cmd_info, "summarise any readable recording")
     p.add_argument("file")
     add_input_options(p)
+
+    p = add("synth", _cmd_synth, "build the synthetic driving world: one HDF5 per traverse + manifest")
+    p.add_argument("outdir")
+    p.add_argument("--size", default="tiny", help="tiny (tests, demo: about a minute), small, or full (experiments)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--conditions", metavar="A,B,...", help="traverse conditions (default: the size's six)")
+    p.add_argument("--workers", type=int, default=1, help="traverses simulated in parallel processes")
+    p.add_argument("--overwrite", action="store_true", help="replace the files of an earlier run")
 
     p = add("demo", _cmd_demo, "run the built-in pipeline on synthetic data")
     p.add_argument("outdir", nargs="?", default="evvpr_demo", help="output folder (default: ./evvpr_demo)")

@@ -7,18 +7,20 @@ returns a small summary that the CLI prints.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from evvpr.events import Events, SensorSize
 from evvpr.io import h5
 from evvpr.io.formats import open_source
-from evvpr.io.source import Chunk, Gps, Source
+from evvpr.io.gps import attach_gps
+from evvpr.io.source import Chunk, Gps
 
-__all__ = ["Summary", "convert", "inspect", "demo"]
+__all__ = ["Summary", "convert", "summarise", "demo"]
 
 
 @dataclass
@@ -75,17 +77,6 @@ class Summary:
         return [line for line in out if line is not None]
 
 
-def _with_gps(source: Source, gps: Gps | None) -> Source:
-    if gps is None:
-        return source
-
-    def chunks() -> Iterator[Chunk]:
-        yield Chunk(gps=gps)
-        yield from source.chunks()
-
-    return Source(source.path, source.size, source.sensor, chunks, source.format)
-
-
 def convert(
     src: str | os.PathLike[str],
     dst: str | os.PathLike[str],
@@ -96,6 +87,7 @@ def convert(
     overwrite: bool = False,
     options: h5.H5Options = h5.H5Options(),
     progress: Callable[[Chunk], None] | None = None,
+    **reader_options: Any,
 ) -> Summary:
     """Convert any readable recording to the native HDF5 layout, streaming.
 
@@ -103,14 +95,16 @@ def convert(
     ----------
     src, dst
         Input recording and output ``.h5`` path (written atomically).
-    format, size
+    format, size, reader_options
         Passed to :func:`evvpr.io.open_source`.
     gps
         GPS fixes to store with the events (e.g. from :func:`evvpr.io.gps.read_nmea`).
     progress
         Called with each chunk once it is written.
     """
-    source = _with_gps(open_source(src, format=format, size=size), gps)
+    source = open_source(src, format=format, size=size, **reader_options)
+    if gps is not None:
+        source = attach_gps(source, gps)
     summary = Summary(Path(dst), source.size, source.sensor, source.format)
 
     def step(chunk: Chunk) -> None:
@@ -122,16 +116,17 @@ def convert(
     return summary
 
 
-def inspect(
+def summarise(
     path: str | os.PathLike[str],
     *,
     format: str | None = None,
     size: SensorSize | None = None,
     progress: Callable[[Chunk], None] | None = None,
+    **reader_options: Any,
 ) -> Summary:
     """Summarise a recording. Native HDF5 files are summarised from their metadata
     alone; other formats are decoded once, streaming."""
-    source = open_source(path, format=format, size=size)
+    source = open_source(path, format=format, size=size, **reader_options)
     if source.format == "h5":
         with h5.H5Reader(path, size=size) as reader:
             info = reader.info()
@@ -182,4 +177,4 @@ def demo(outdir: str | os.PathLike[str], *, seed: int = 0) -> list[Summary]:
     with h5.H5Writer(path, size, sensor="synthetic moving bars", overwrite=True) as writer:
         for start in range(0, len(events), 500_000):
             writer.append(events[start : start + 500_000])
-    return [inspect(path)]
+    return [summarise(path)]

@@ -1,10 +1,12 @@
 """Reading and writing event recordings.
 
 Every reader registers itself in :data:`FORMATS`; :func:`open_source` opens any of
-them and :func:`read` loads one whole.
+them and :func:`read` loads one whole. Readers import their decoding libraries only
+when a file is opened.
 """
 
-from evvpr.io import h5  # noqa: F401  (registers the native format)
+# Importing a reader module registers its formats, in this order of sniffing.
+from evvpr.io import h5, aedat4, prophesee, aedat_legacy, ddd, rosbag, v2e, text, gps  # noqa: F401, I001
 from evvpr.io.formats import FORMATS, FormatSpec, detect_format, open_source
 from evvpr.io.source import Chunk, Frames, Gps, Imu, Recording, Source, Triggers, gather
 

@@ -7,10 +7,12 @@ and falls back to the file suffix.
 
 from __future__ import annotations
 
+import inspect
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from evvpr.errors import EventFormatError
 from evvpr.events import SensorSize
@@ -76,7 +78,11 @@ def detect_format(path: str | os.PathLike[str]) -> FormatSpec:
 
 
 def open_source(
-    path: str | os.PathLike[str], *, format: str | None = None, size: SensorSize | None = None
+    path: str | os.PathLike[str],
+    *,
+    format: str | None = None,
+    size: SensorSize | None = None,
+    **options: Any,
 ) -> Source:
     """Open a recording of any registered format.
 
@@ -88,6 +94,10 @@ def open_source(
         Registry name; detected from the content when omitted.
     size
         Sensor size, for files whose header lacks it (or to override it).
+    **options
+        Reader-specific keywords (e.g. ``camera`` for AEDAT 2.0, ``columns`` for
+        text, ``events_topic`` for ROS bags); a reader that does not take one raises
+        :class:`ValueError` naming the options it does take.
     """
     path = Path(path)
     spec = FORMATS.get(format) if format else detect_format(path)
@@ -95,4 +105,13 @@ def open_source(
         raise FileNotFoundError(f"{path}: no such file")
     if path.stat().st_size == 0:
         raise EventFormatError("the file is empty (0 bytes)", path=path)
-    return spec.open(path, size=size)
+    params = inspect.signature(spec.open).parameters.values()
+    if options and not any(p.kind is p.VAR_KEYWORD for p in params):
+        accepted = [p.name for p in params if p.kind is p.KEYWORD_ONLY and p.name != "size"]
+        unknown = sorted(set(options) - set(accepted))
+        if unknown:
+            raise ValueError(
+                f"the {spec.name} reader takes no option {', '.join(unknown)}; "
+                f"it takes: {', '.join(accepted) or 'none'}"
+            )
+    return spec.open(path, size=size, **options)

@@ -21,7 +21,6 @@ own ``EventSlicer`` reads evvpr files; the reader also accepts them under
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,8 +31,9 @@ import hdf5plugin  # noqa: F401  (registers Blosc and other filters with h5py)
 import numpy as np
 
 from evvpr import __version__
-from evvpr.errors import DestinationExistsError, EventFormatError, EventOrderError, SensorSizeError
+from evvpr.errors import EventFormatError, EventOrderError, SensorSizeError
 from evvpr.events import Events, SensorSize
+from evvpr.io.atomic import commit, refuse_existing, temporary_sibling
 from evvpr.io.formats import FORMATS, FormatSpec
 from evvpr.io.source import Chunk, Frames, Gps, Imu, Recording, Source, Triggers
 
@@ -86,34 +86,6 @@ class H5Options:
         return {}
 
 
-def _temporary_sibling(path: Path) -> Path:
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(name, 0o666 & ~umask)  # the permissions an ordinary new file would get
-    return Path(name)
-
-
-def _commit(tmp: Path, dst: Path, overwrite: bool) -> None:
-    """Move a finished temporary file to ``dst`` atomically."""
-    if overwrite:
-        os.replace(tmp, dst)
-        return
-    try:
-        os.link(tmp, dst)  # fails if dst appeared meanwhile: never clobbers
-    except FileExistsError:
-        tmp.unlink(missing_ok=True)
-        raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=dst) from None
-    except OSError:  # file systems without hard links
-        if dst.exists():
-            tmp.unlink(missing_ok=True)
-            raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=dst) from None
-        os.replace(tmp, dst)
-        return
-    tmp.unlink()
-
-
 class H5Writer:
     """Stream events and side streams into a new HDF5 file.
 
@@ -153,17 +125,13 @@ class H5Writer:
         options: H5Options = H5Options(),
         attrs: dict[str, Any] | None = None,
     ) -> None:
-        self.path = Path(path)
-        if self.path.exists() and not overwrite:
-            raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=self.path)
-        if not self.path.parent.is_dir():
-            raise FileNotFoundError(f"{self.path.parent}: output folder does not exist")
+        self.path = refuse_existing(path, overwrite)
         self.size = size
         self.options = options
         self._overwrite = overwrite
         self._t_offset = t_offset_us
         self._closed = True  # until the file exists, there is nothing to clean up
-        self._tmp = _temporary_sibling(self.path)
+        self._tmp = temporary_sibling(self.path)
         try:
             self._create(size, sensor, source_file, options, attrs)
         except BaseException:
@@ -342,7 +310,7 @@ class H5Writer:
         self._file.create_dataset("t_offset", data=np.int64(self._t_offset or 0))
         self._file.close()
         self._closed = True
-        _commit(self._tmp, self.path, self._overwrite)
+        commit(self._tmp, self.path, overwrite=self._overwrite)
         return self.path
 
     def abort(self) -> None:
