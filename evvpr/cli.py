@@ -122,6 +122,47 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_represent(args: argparse.Namespace) -> int:
+    from evvpr.represent import RepresentConfig
+    from evvpr.sampling import parse_duration_us, represent_recording, resolve_sample_times
+
+    dt_us = parse_duration_us(args.dt)
+    config = RepresentConfig(kind=args.kind, dt_us=dt_us, bins=args.bins, tau_us=parse_duration_us(args.tau),
+                             voxel_normalize=args.voxel_normalize)
+    times = resolve_sample_times(args.input, times=args.times, every=args.every, dt_us=dt_us,
+                                 unit=args.times_unit, relative=args.times_relative,
+                                 full_windows=not args.partial_windows)
+    with _count_progress("representing") as progress:
+        report = represent_recording(
+            args.input, args.output, config, times_us=times, overwrite=args.overwrite,
+            preview_dir=args.previews, preview_every=args.preview_every,
+            progress=None if progress is None else (lambda done, total: progress(args.kind, done, total)),
+        )
+    print(f"wrote {report.path}: {report.n_samples} x {report.kind} of shape {report.shape}, "
+          f"{report.n_empty} empty windows, {report.n_previews} previews")
+    return 0
+
+
+def _cmd_denoise(args: argparse.Namespace) -> int:
+    from evvpr.denoise import DenoiseConfig, denoise_recording
+
+    config = DenoiseConfig(
+        hot_pixels=args.hot_pixels, hot_n_std=args.hot_n_std, hot_pixels_file=args.hot_pixels_file,
+        refractory_us=args.refractory_us, refractory_extend=args.refractory_extend,
+        baf_us=args.baf_us, baf_connectivity=args.baf_connectivity,
+    )
+    with _count_progress("denoising") as progress:
+        report = denoise_recording(
+            args.input, args.output, config, overwrite=args.overwrite, hot_pixels_out=args.write_hot_pixels,
+            progress=None if progress is None else (lambda done, total: progress("events", done, total)),
+        )
+    print(f"wrote {args.output}: kept {report.n_out:,} of {report.n_in:,} events")
+    for name, count in report.removed.items():
+        print(f"removed by {name}: {count:,}")
+    print(f"hot pixels: {len(report.hot_pixels)}")
+    return 0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from sim.scenes import synth
 
@@ -176,6 +217,42 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("info", _cmd_info, "summarise any readable recording")
     p.add_argument("file")
     add_input_options(p)
+
+    from evvpr.represent import REPRESENTATIONS
+
+    p = add("represent", _cmd_represent, "event images, tensors, voxel grids ... at sample times of a recording")
+    p.add_argument("input", help="evvpr HDF5 recording")
+    p.add_argument("output", help="output .h5 or .npz")
+    p.add_argument("--kind", choices=REPRESENTATIONS.names(), default="tensor",
+                   help="; ".join(f"{s.name}: {s.description}" for s in REPRESENTATIONS))
+    when = p.add_mutually_exclusive_group(required=True)
+    when.add_argument("--times", metavar="FILE|gps", help="sample times from a text file, or the GPS fixes")
+    when.add_argument("--every", metavar="DURATION", help="regular sample times, e.g. 1s or 250ms")
+    p.add_argument("--dt", default="0.1", metavar="DURATION", help="window half-width (default 0.1 s)")
+    p.add_argument("--bins", type=int, default=10, help="time bins of tensor and voxel (default 10)")
+    p.add_argument("--tau", default="50ms", metavar="DURATION", help="time-surface decay (default 50 ms)")
+    p.add_argument("--voxel-normalize", action="store_true", help="standardise voxel grids as E2VID does")
+    p.add_argument("--times-unit", choices=["auto", "s", "us"], default="auto", help="unit of the times file")
+    p.add_argument("--times-relative", action="store_true", help="times are relative to the first event")
+    p.add_argument("--partial-windows", action="store_true",
+                   help="with --every, also sample where the window reaches past the recording")
+    p.add_argument("--previews", metavar="DIR", help="write PNG previews into DIR")
+    p.add_argument("--preview-every", type=int, default=1, metavar="N", help="preview every N-th sample")
+    p.add_argument("--overwrite", action="store_true")
+
+    p = add("denoise", _cmd_denoise, "remove hot pixels and noise events from a recording")
+    p.add_argument("input", help="evvpr HDF5 recording")
+    p.add_argument("output", help="HDF5 file to write")
+    p.add_argument("--hot-pixels", metavar="N|auto", help="remove the N busiest pixels, or those above mean + k std")
+    p.add_argument("--hot-n-std", type=float, default=5.0, metavar="K", help="k for --hot-pixels auto (default 5)")
+    p.add_argument("--hot-pixels-file", metavar="FILE", help="hot_pixels.txt (x, y lines) to remove as well")
+    p.add_argument("--write-hot-pixels", metavar="FILE", help="write the hot pixels found to FILE")
+    p.add_argument("--refractory-us", type=int, metavar="US", help="per-pixel dead time")
+    p.add_argument("--refractory-extend", action="store_true", help="removed events restart the dead time")
+    p.add_argument("--baf-us", type=int, nargs="?", const=2000, metavar="US",
+                   help="background-activity filter window (bare flag: 2000 us)")
+    p.add_argument("--baf-connectivity", type=int, choices=[4, 8], default=8)
+    p.add_argument("--overwrite", action="store_true")
 
     p = add("synth", _cmd_synth, "build the synthetic driving world: one HDF5 per traverse + manifest")
     p.add_argument("outdir")

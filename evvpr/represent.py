@@ -547,11 +547,15 @@ REPRESENTATIONS: Registry[RepresentationSpec] = Registry("representation", entry
 
 
 def _grey(a: np.ndarray) -> np.ndarray:
+    """Minimum to black, the 99th percentile of the pixels above it to white (so a
+    few busy pixels do not leave the rest dark)."""
     a = np.asarray(a, np.float64)
-    lo, hi = (a.min(), a.max()) if a.size else (0.0, 0.0)
-    if hi <= lo:
+    lo = a.min() if a.size else 0.0
+    above = a[a > lo]
+    if not above.size:
         return np.zeros(a.shape, np.uint8)
-    return np.round((a - lo) * (255.0 / (hi - lo))).astype(np.uint8)
+    hi = np.percentile(above, 99)
+    return np.round(np.clip((a - lo) * (255.0 / (hi - lo)), 0, 255)).astype(np.uint8)
 
 
 def _red_blue(on: np.ndarray, off: np.ndarray) -> np.ndarray:

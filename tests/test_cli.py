@@ -93,3 +93,28 @@ def test_missing_file_and_bad_size(tmp_path):
     assert out.returncode == 1 and "no such file" in out.stderr
     out = run("info", str(tmp_path / "x.raw"), "--size", "640")
     assert out.returncode == 2 and "HxW" in out.stderr
+
+
+def test_represent_and_denoise_commands(tmp_path, capsys):
+    from evvpr.represent import event_tensor
+
+    src = tmp_path / "rec.h5"
+    events = make_events(200_000, rate_hz=2e5)  # one second
+    with H5Writer(src, events.size) as w:
+        w.append(events)
+    out = tmp_path / "tensors.npz"
+    assert main(["represent", str(src), str(out), "--kind", "tensor", "--every", "250ms", "--dt", "0.1"]) == 0
+    assert "tensor of shape (10, 260, 346)" in capsys.readouterr().out
+    saved = np.load(out)
+    assert len(saved["t_us"]) >= 3
+    t = int(saved["t_us"][1])
+    assert np.array_equal(saved["data"][1], event_tensor(events, t, dt_us=100_000, bins=10))
+
+    dst = tmp_path / "clean.h5"
+    assert main(["denoise", str(src), str(dst), "--baf-us", "--refractory-us", "100"]) == 0
+    text = capsys.readouterr().out
+    with H5Reader(dst) as reader:
+        kept = reader.n_events
+    assert f"kept {kept:,} of 200,000 events" in text and 0 < kept < 200_000
+    out = run("represent", str(src), str(tmp_path / "x.npz"), "--kind", "nope", "--every", "1s")
+    assert out.returncode == 2 and "invalid choice" in out.stderr
