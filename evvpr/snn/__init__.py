@@ -1,0 +1,50 @@
+"""Spiking networks in JAX: Nengo-exact neuron and synapse models and the time loop.
+
+:mod:`evvpr.snn.neurons` holds the neuron models (:data:`RectifiedLinear`,
+:data:`SpikingRectifiedLinear`, :data:`LIFRate`, :data:`LIF`), :mod:`evvpr.snn.synapses`
+the :data:`Lowpass` synapse and :mod:`evvpr.snn.run` the ``lax.scan`` loop that presents
+input bins and reads the output through a synapse.
+"""
+
+from evvpr.snn.neurons import (
+    DT,
+    LIF,
+    NEURONS,
+    LIFParams,
+    LIFRate,
+    LIFState,
+    NeuronModel,
+    NoState,
+    RectifiedLinear,
+    RectifiedLinearParams,
+    SpikingRectifiedLinear,
+    VoltageState,
+    spike_counts,
+)
+from evvpr.snn.run import Readout, RunResult, count_spikes, neuron_cell, run
+from evvpr.snn.synapses import Lowpass, LowpassParams, LowpassState, lowpass_filt
+
+__all__ = [
+    "DT",
+    "LIF",
+    "NEURONS",
+    "LIFParams",
+    "LIFRate",
+    "LIFState",
+    "NeuronModel",
+    "NoState",
+    "RectifiedLinear",
+    "RectifiedLinearParams",
+    "SpikingRectifiedLinear",
+    "VoltageState",
+    "spike_counts",
+    "Lowpass",
+    "LowpassParams",
+    "LowpassState",
+    "lowpass_filt",
+    "Readout",
+    "RunResult",
+    "count_spikes",
+    "neuron_cell",
+    "run",
+]
