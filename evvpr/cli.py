@@ -163,6 +163,25 @@ def _cmd_denoise(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from sim import simulate_file
+
+    progress = None
+    with _count_progress("simulating") as bar:
+        if bar is not None:
+            def progress(summary) -> None:
+                bar("frames", summary.frames, summary.total_frames)
+        summary = simulate_file(
+            args.input, args.output, preset=args.preset, threshold=args.threshold, fps_in=args.fps_in,
+            upsample=args.upsample, seed=args.seed, overwrite=args.overwrite, progress=progress,
+            timestamps=args.timestamps,
+        )
+    print(f"wrote {args.output}")
+    for line in summary.lines():
+        print(line)
+    return 0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from sim.scenes import synth
 
@@ -252,6 +271,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baf-us", type=int, nargs="?", const=2000, metavar="US",
                    help="background-activity filter window (bare flag: 2000 us)")
     p.add_argument("--baf-connectivity", type=int, choices=[4, 8], default=8)
+    p.add_argument("--overwrite", action="store_true")
+
+    from sim.frames import UPSAMPLE_MODES
+    from sim.pixel import PRESETS
+
+    p = add("simulate", _cmd_simulate, "simulate events from a video, image folder or frame array")
+    p.add_argument("input", help="video file, image folder (timestamps.txt or --fps-in) or .npy/.npz frames")
+    p.add_argument("output", help="HDF5 file to write (events and the input frames as APS frames)")
+    p.add_argument("--preset", choices=list(PRESETS), default="davis346", help="pixel model (default davis346)")
+    p.add_argument("--threshold", type=float, metavar="C", help="ON and OFF contrast threshold, log units")
+    p.add_argument("--fps-in", type=float, metavar="F", help="input frame rate, replacing the file's times")
+    p.add_argument("--timestamps", metavar="FILE", help="frame times, one per line (s, ms or us)")
+    p.add_argument("--upsample", choices=list(UPSAMPLE_MODES), default="adaptive",
+                   help="frame interpolation between input frames (default adaptive)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pixel mismatch and noise")
     p.add_argument("--overwrite", action="store_true")
 
     p = add("synth", _cmd_synth, "build the synthetic driving world: one HDF5 per traverse + manifest")

@@ -32,7 +32,9 @@ class EvvprError(Exception):
     offset
         Byte offset in ``path`` of the problem, if known.
     index
-        Event (or record) index of the problem, if known.
+        Index of the offending record, if known.
+    unit
+        What ``index`` counts: ``"event"`` (default), ``"frame"``, ``"line"``, ...
     """
 
     def __init__(
@@ -42,11 +44,13 @@ class EvvprError(Exception):
         path: str | os.PathLike[str] | None = None,
         offset: int | None = None,
         index: int | None = None,
+        unit: str = "event",
     ) -> None:
         self.message = message
         self.path = None if path is None else os.fspath(path)
         self.offset = offset
         self.index = index
+        self.unit = unit
         super().__init__(self._format())
 
     def _format(self) -> str:
@@ -56,18 +60,15 @@ class EvvprError(Exception):
         if self.offset is not None:
             where.append(f"byte offset {self.offset}")
         if self.index is not None:
-            where.append(f"event {self.index}")
+            where.append(f"{self.unit} {self.index}")
         return ": ".join([*where, self.message])
 
     def __reduce__(self):  # keep keyword fields through pickling (multiprocessing)
-        return (
-            _rebuild,
-            (type(self), self.message, self.path, self.offset, self.index),
-        )
+        return (_rebuild, (type(self), self.message, self.path, self.offset, self.index, self.unit))
 
 
-def _rebuild(cls, message, path, offset, index):
-    return cls(message, path=path, offset=offset, index=index)
+def _rebuild(cls, message, path, offset, index, unit):
+    return cls(message, path=path, offset=offset, index=index, unit=unit)
 
 
 class EventFormatError(EvvprError, ValueError):
