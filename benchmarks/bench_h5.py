@@ -18,7 +18,6 @@ import argparse
 import multiprocessing as mp
 import os
 import resource
-import statistics
 import sys
 import tempfile
 import time

@@ -41,7 +41,6 @@ __all__ = ["LAYOUT_VERSION", "H5Options", "H5Writer", "H5Reader", "H5Info", "wri
 
 LAYOUT_VERSION = 1
 _HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
-_POLARITY = np.array([-1, 1], dtype=np.int8)
 
 
 @dataclass(frozen=True)
@@ -473,11 +472,14 @@ class H5Reader:
         p = self._ev["p"][start:stop]
         if p.dtype != np.uint8 or (len(p) and p.max() > 1):
             p = (p > 0).view(np.uint8)  # DSEC and others may store polarity as bool or int
+        p = p.view(np.int8)
+        p <<= 1  # 0/1 -> -1/+1 in place on the freshly read array
+        p -= 1
         return Events(
             t,
             self._ev["x"][start:stop].astype(np.uint16, copy=False),
             self._ev["y"][start:stop].astype(np.uint16, copy=False),
-            _POLARITY[p],
+            p,
             self.size,
         )
 
