@@ -113,20 +113,24 @@ def lookup_evvpr(path: str, repeats: int = 2000) -> dict:
     with H5Reader(path) as reader:
         info = reader.info()
         starts = rng.integers(info.t_first_us, info.t_last_us, repeats)
-        times = []
+        times, cpu = [], []
         for t0 in starts:
-            a = time.perf_counter()
+            a, c = time.perf_counter(), time.process_time()
             reader.find_window(int(t0), int(t0) + 10_000)
             times.append(time.perf_counter() - a)
+            cpu.append(time.process_time() - c)
         # Exactness check on a few windows against numpy on the same slice.
         for t0 in starts[:20]:
             i0, i1 = reader.find_window(int(t0), int(t0) + 10_000)
             ref = reader.read(max(0, i0 - 5000), i1 + 5000)
             j0, j1 = np.searchsorted(ref.t_us, [t0, t0 + 10_000]) + max(0, i0 - 5000)
             assert (i0, i1) == (j0, j1)
-    times_ms = np.array(times) * 1e3
+    times_ms, cpu_ms = np.array(times) * 1e3, np.array(cpu) * 1e3
+    # Wall time includes preemption by other processes (a time slice is several ms);
+    # CPU time is the look-up's own cost.
     return {"median_ms": float(np.median(times_ms)), "p99_ms": float(np.percentile(times_ms, 99)),
-            "max_ms": float(times_ms.max())}
+            "max_ms": float(times_ms.max()), "cpu_median_ms": float(np.median(cpu_ms)),
+            "cpu_p99_ms": float(np.percentile(cpu_ms, 99)), "load_average": os.getloadavg()[0]}
 
 
 def write_plain(path: str, n_events: int) -> dict:
@@ -229,7 +233,8 @@ def main() -> None:
     }
     targets = {"write_meps>=20": result["evvpr_write"]["meps"] >= 20,
                "read_meps>=50": result["evvpr_read"]["meps"] >= 50,
-               "lookup_p99_ms<1": result["evvpr_lookup"]["p99_ms"] < 1}
+               "lookup_p99_ms<1": result["evvpr_lookup"]["p99_ms"] < 1,
+               "lookup_cpu_p99_ms<1": result["evvpr_lookup"]["cpu_p99_ms"] < 1}
     if args.big_events:
         targets["big_file_gb"] = result["big_write"]["file_bytes"] / 1e9
         targets["big_peak_rss_mib<1024"] = max(result["big_write"]["peak_rss_mib"], result["big_read"]["peak_rss_mib"]) < 1024
@@ -243,7 +248,8 @@ def main() -> None:
     print(f"read   evvpr         {r['meps']:7.1f} M ev/s  peak {r['peak_rss_mib']:.0f} MiB")
     print(f"read   h5py plain    {pr['meps']:7.1f} M ev/s  peak {pr['peak_rss_mib']:.0f} MiB")
     lk, lks, lp = result["evvpr_lookup"], result["evvpr_lookup_small_file"], result["plain_lookup"]
-    print(f"lookup evvpr {lk['median_ms']:.3f} ms median, {lk['p99_ms']:.3f} ms p99 "
+    print(f"lookup evvpr {lk['median_ms']:.3f} ms median, {lk['p99_ms']:.3f} ms p99 wall, "
+          f"{lk['cpu_p99_ms']:.3f} ms p99 CPU (load average {lk['load_average']:.1f}) "
           f"({args.small_events:,}-event file: {lks['median_ms']:.3f} / {lks['p99_ms']:.3f} ms)")
     print(f"lookup plain bisection {lp['median_ms']:.3f} ms median")
     if args.big_events:
