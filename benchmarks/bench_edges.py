@@ -1,0 +1,203 @@
+"""Edge images per second at 346x260 on CPU: Ev-ReconNet-C and the Canny baseline.
+
+Same input for every method in one run: an Ev-ReconNet event image (346x260,
+standardised |ON - OFF| counts) of ``--events`` random events in its 0.2 s window,
+and a uint8 intensity frame of the same size (a smoothed random scene). Measured,
+on one core (torch, OpenCV and numba single-threaded, the process pinned to one
+CPU):
+
+- ``evreconnet-c`` (default widths 8, 16, 32, 64; random weights, which do not
+  change the speed), batch 1 and batch ``--batch``: eager torch in inference mode,
+  the eager model in channels-last memory layout, TorchScript (traced and frozen)
+  and ``torch.compile`` (inductor; skipped with the reason when it fails). Every
+  variant's output is checked against eager before timing;
+- end to end for one image: event image from the events (evvpr.represent) plus the
+  eager network;
+- ``canny-aps`` (scikit-image Canny, evvpr's definition) and its peer, OpenCV's
+  ``cv2.Canny`` on the same frame (a different detector implementation; its speed
+  is what a user choosing OpenCV would get).
+
+Each timing is the median of ``--repeat`` runs after one warm-up, in CPU seconds of
+the process (robust to other processes sharing the machine); median wall times are
+recorded too. Results go to ``bench_edges.json`` next to this script.
+
+Usage::
+
+    uv run python benchmarks/bench_edges.py [--events 1000000] [--batch 8] [--repeat 7]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine, pin_one_core, write_json  # noqa: E402
+
+HEIGHT, WIDTH = 260, 346
+
+
+def _time(fn: Callable[[], object], repeat: int) -> dict[str, float]:
+    fn()  # warm-up
+    cpu, wall = [], []
+    for _ in range(repeat):
+        c0, w0 = time.process_time(), time.perf_counter()
+        fn()
+        cpu.append(time.process_time() - c0)
+        wall.append(time.perf_counter() - w0)
+    return {"cpu_s": statistics.median(cpu), "wall_s": statistics.median(wall)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--events", type=int, default=1_000_000)
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--repeat", type=int, default=7)
+    parser.add_argument("--no-compile", action="store_true", help="skip torch.compile (slow to build)")
+    args = parser.parse_args()
+    pin_one_core()
+
+    import cv2
+    import torch
+
+    from evvpr.edges.canny import CannyAps
+    from evvpr.edges.unet import build_unet, count_parameters, macs
+    from evvpr.events import Events, SensorSize
+    from evvpr.represent import event_image
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(0)
+    size = SensorSize(HEIGHT, WIDTH)
+    n = args.events
+    t = np.sort(rng.integers(900_000, 1_100_000, n))
+    events = Events.from_arrays(t, rng.integers(0, WIDTH, n), rng.integers(0, HEIGHT, n), rng.integers(0, 2, n), size)
+    image = event_image(events, 1_000_000)
+    frame = cv2.GaussianBlur((rng.random((HEIGHT, WIDTH)) * 255).astype(np.uint8), (0, 0), 3)
+
+    model = build_unet(seed=0).eval()
+    x1 = torch.from_numpy(image)[None, None].contiguous()
+    xb = x1.repeat(args.batch, 1, 1, 1)
+    results: dict[str, dict] = {}
+
+    def record(name: str, fn: Callable[[], object], images: int) -> None:
+        timing = _time(fn, args.repeat)
+        timing["images"] = images
+        timing["images_per_s"] = images / timing["cpu_s"]
+        results[name] = timing
+        print(f"{name:40s} {timing['images_per_s']:8.2f} images/s  (cpu {timing['cpu_s'] * 1e3:8.1f} ms, "
+              f"wall {timing['wall_s'] * 1e3:8.1f} ms)", flush=True)
+
+    with torch.inference_mode():
+        reference_1, reference_b = model(x1), model(xb)
+
+        def eager(x):
+            with torch.inference_mode():
+                return model(x)
+
+        record("evreconnet-c eager, batch 1", lambda: eager(x1), 1)
+        record(f"evreconnet-c eager, batch {args.batch}", lambda: eager(xb), args.batch)
+
+        model_cl = build_unet(seed=0).eval().to(memory_format=torch.channels_last)
+        x1_cl, xb_cl = x1.to(memory_format=torch.channels_last), xb.to(memory_format=torch.channels_last)
+        torch.testing.assert_close(model_cl(x1_cl), reference_1, rtol=1e-4, atol=1e-4)
+
+        def eager_cl(x):
+            with torch.inference_mode():
+                return model_cl(x)
+
+        record("evreconnet-c channels-last, batch 1", lambda: eager_cl(x1_cl), 1)
+        record(f"evreconnet-c channels-last, batch {args.batch}", lambda: eager_cl(xb_cl), args.batch)
+
+    with torch.no_grad():
+        scripted = torch.jit.freeze(torch.jit.trace(model, x1, check_trace=False))
+        scripted_b = torch.jit.freeze(torch.jit.trace(model, xb, check_trace=False))
+        torch.testing.assert_close(scripted(x1), reference_1, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(scripted_b(xb), reference_b, rtol=1e-4, atol=1e-4)
+
+    def run_scripted(fn, x):
+        with torch.no_grad():
+            return fn(x)
+
+    record("evreconnet-c TorchScript, batch 1", lambda: run_scripted(scripted, x1), 1)
+    record(f"evreconnet-c TorchScript, batch {args.batch}", lambda: run_scripted(scripted_b, xb), args.batch)
+
+    compile_note = None
+    if args.no_compile:
+        compile_note = "skipped (--no-compile)"
+    else:
+        try:
+            compiled = torch.compile(model, dynamic=False)
+            with torch.no_grad():
+                torch.testing.assert_close(compiled(x1), reference_1, rtol=1e-4, atol=1e-4)
+                torch.testing.assert_close(compiled(xb), reference_b, rtol=1e-4, atol=1e-4)
+
+            def run_compiled(x):
+                with torch.no_grad():
+                    return compiled(x)
+
+            record("evreconnet-c torch.compile, batch 1", lambda: run_compiled(x1), 1)
+            record(f"evreconnet-c torch.compile, batch {args.batch}", lambda: run_compiled(xb), args.batch)
+        except Exception as exc:  # noqa: BLE001 - record why, keep the other numbers
+            compile_note = f"failed: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+            print(f"torch.compile {compile_note}")
+
+    def end_to_end():
+        img = event_image(events, 1_000_000)
+        with torch.inference_mode():
+            return torch.sigmoid(model(torch.from_numpy(img)[None, None]))
+
+    record("event image + evreconnet-c eager, batch 1", end_to_end, 1)
+
+    canny = CannyAps()
+    frames_b = np.repeat(frame[None], args.batch, axis=0)
+    record("canny-aps (scikit-image), batch 1", lambda: canny(frame[None]), 1)
+    record(f"canny-aps (scikit-image), batch {args.batch}", lambda: canny(frames_b), args.batch)
+    record("peer: cv2.Canny (OpenCV), batch 1", lambda: cv2.Canny(frame, 50, 150), 1)
+
+    base1 = results["evreconnet-c eager, batch 1"]["images_per_s"]
+    ratios = {name: r["images_per_s"] / base1 for name, r in results.items() if name.startswith("evreconnet-c")}
+    ratios["canny-aps / cv2.Canny"] = (
+        results["canny-aps (scikit-image), batch 1"]["images_per_s"]
+        / results["peer: cv2.Canny (OpenCV), batch 1"]["images_per_s"]
+    )
+    print("\nspeed relative to eager batch 1:")
+    for name, ratio in ratios.items():
+        print(f"  {name:40s} x{ratio:.2f}")
+
+    write_json(
+        Path(__file__).with_suffix(".json"),
+        {
+            "benchmark": "edge images per second at 346x260",
+            "machine": machine(("torch", "opencv-python-headless", "scikit-image", "numba")),
+            "threads": 1,
+            "input": {
+                "height": HEIGHT,
+                "width": WIDTH,
+                "events_in_window": n,
+                "batch": args.batch,
+                "model": {"widths": [8, 16, 32, 64], "parameters": count_parameters(model),
+                          "macs_per_image": macs(model.config, HEIGHT, WIDTH)},
+            },
+            "repeat": args.repeat,
+            "timing": "median CPU seconds of the process after one warm-up (wall seconds recorded too)",
+            "results": results,
+            "ratios_vs_eager_batch1": ratios,
+            "torch_compile": compile_note or "ok",
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,637 @@
+"""Edge data: training pairs from recordings, and edge images of whole recordings.
+
+Training pairs (:func:`build_pairs`): for each target time ``t`` of an evvpr HDF5
+recording, the input is Ev-ReconNet's event image (or event tensor) of the window
+``[t - dt_us, t + dt_us)`` (:mod:`evvpr.represent`), and the target is either
+
+- ``target = "canny"``: Canny edges (:mod:`evvpr.edges.canny`) of the intensity
+  frame ``/frames/data`` at ``/frames/t_us = t`` (any recording with APS or video
+  frames), or
+- ``target = "edges"``: a stored edge map, ``/<edges_group>/data`` (N, H, W) bool or
+  uint8 (nonzero on an edge) at ``/<edges_group>/t_us``, in the recording itself or
+  in the file beside it named ``<stem><edges_suffix>`` (the synthetic world of
+  :func:`sim.scenes.world.synth` writes ``<traverse>.h5`` and ``<traverse>_edges.h5``).
+
+Only times whose window holds at least ``min_events`` events are used.
+
+Edge images of a recording (:func:`reconstruct_recording`): any registered
+reconstructor at chosen times, streaming one batch of windows at a time from
+:class:`~evvpr.io.h5.H5Reader`, written as an HDF5 file or a folder of PNGs (see
+the function for the layout), atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evvpr.edges.canny import CannyConfig, canny_edges
+from evvpr.errors import DestinationExistsError, EventFormatError, EvvprError
+
+__all__ = [
+    "EmptyRecordingError",
+    "PairsConfig",
+    "EdgePairs",
+    "build_pairs",
+    "edges_file",
+    "represent_window",
+    "sample_times",
+    "load_times",
+    "EdgeOutput",
+    "reconstruct_recording",
+    "read_edges",
+]
+
+#: Layout name stored in the root attribute ``layout`` of edge files.
+EDGES_LAYOUT = "evvpr-edges"
+
+
+class EmptyRecordingError(EvvprError, ValueError):
+    """A recording without the events, frames or edge maps that the task needs."""
+
+
+# ======================================================================== pairs
+@dataclass(frozen=True)
+class PairsConfig:
+    """How training pairs are made.
+
+    Parameters
+    ----------
+    target
+        ``"canny"`` (Canny of ``/frames``) or ``"edges"`` (stored ground-truth maps).
+    edges_group
+        Group holding the stored maps for ``target = "edges"``.
+    edges_suffix
+        Name ending of the file beside a recording ``<stem>.h5`` that holds its stored
+        maps when the recording itself has no ``edges_group``.
+    canny
+        Canny settings for ``target = "canny"`` (recorded in the manifest).
+    input_kind
+        ``"event_image"`` (Ev-ReconNet-C) or ``"event_tensor"``.
+    dt_us
+        Half-width of the event window, microseconds (Ev-ReconNet: 0.1 s).
+    bins
+        Time bins of the event tensor.
+    stride
+        Use every ``stride``-th target time of each file.
+    max_per_file
+        At most this many pairs per file (evenly spread), or None for all.
+    min_events
+        Skip target times whose window holds fewer events.
+    """
+
+    target: str = "canny"
+    edges_group: str = "edges"
+    edges_suffix: str = "_edges.h5"
+    canny: CannyConfig = CannyConfig()
+    input_kind: str = "event_image"
+    dt_us: int = 100_000
+    bins: int = 10
+    stride: int = 1
+    max_per_file: int | None = None
+    min_events: int = 1
+
+    def __post_init__(self) -> None:
+        if self.target not in ("canny", "edges"):
+            raise ValueError(f"target must be 'canny' or 'edges', found {self.target!r}")
+        if self.input_kind not in ("event_image", "event_tensor"):
+            raise ValueError(f"input_kind must be 'event_image' or 'event_tensor', found {self.input_kind!r}")
+        if isinstance(self.canny, dict):
+            object.__setattr__(self, "canny", CannyConfig(**self.canny))
+        for name in ("dt_us", "bins", "stride"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be positive, found {getattr(self, name)}")
+        if self.max_per_file is not None and self.max_per_file < 1:
+            raise ValueError(f"max_per_file must be positive or None, found {self.max_per_file}")
+
+    @property
+    def channels(self) -> int:
+        return 1 if self.input_kind == "event_image" else self.bins
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["canny"] = self.canny.to_dict()
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class EdgePairs:
+    """Inputs and targets of edge training, in memory.
+
+    Attributes
+    ----------
+    inputs
+        float32 (N, C, H, W): event images (C = 1) or event tensors (C = bins).
+    targets
+        uint8 (N, H, W) in {0, 1}: edge maps.
+    t_us
+        int64 (N,): the time of each pair, microseconds.
+    file_index
+        int32 (N,): index into :attr:`files` of each pair's recording.
+    files
+        The recordings.
+    manifest
+        JSON-serialisable record of the settings and files (for checkpoints).
+    """
+
+    inputs: np.ndarray
+    targets: np.ndarray
+    t_us: np.ndarray
+    file_index: np.ndarray
+    files: tuple[str, ...]
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.t_us)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.inputs.shape[-2:])
+
+    def subset(self, index: np.ndarray | slice) -> EdgePairs:
+        return EdgePairs(
+            self.inputs[index], self.targets[index], self.t_us[index], self.file_index[index], self.files,
+            self.manifest,
+        )
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def represent_window(events, t_us: int, *, input_kind: str, dt_us: int, bins: int) -> np.ndarray:
+    """The network input of the window centred at ``t_us``: float32 (C, H, W)."""
+    from evvpr.represent import event_image, event_tensor
+
+    if input_kind == "event_image":
+        return event_image(events, int(t_us), dt_us=dt_us)[None]
+    if input_kind == "event_tensor":
+        return event_tensor(events, int(t_us), dt_us=dt_us, bins=bins)
+    raise ValueError(f"input_kind must be 'event_image' or 'event_tensor', found {input_kind!r}")
+
+
+def edges_file(path: str | os.PathLike[str], config: PairsConfig = PairsConfig()) -> Path:
+    """The file holding the stored edge maps of recording ``path``: itself if it has
+    ``/<edges_group>``, otherwise ``<stem><edges_suffix>`` beside it."""
+    import h5py
+
+    path = Path(path)
+    with h5py.File(path, "r") as f:
+        if config.edges_group in f:
+            return path
+    return path.with_name(path.stem + config.edges_suffix)
+
+
+def _target_source(f, path: Path, config: PairsConfig) -> tuple[np.ndarray, Any]:
+    """Times and the dataset of the targets of one open h5py file."""
+    group = "frames" if config.target == "canny" else config.edges_group
+    if group not in f or "t_us" not in f[group] or "data" not in f[group]:
+        what = "intensity frames /frames (t_us, data)" if config.target == "canny" else (
+            f"ground-truth edges /{group} (t_us, data) in the file or in {path.stem}{config.edges_suffix} beside it"
+        )
+        raise EmptyRecordingError(f"target {config.target!r} needs {what}; found none", path=path)
+    times = f[group]["t_us"][()].astype(np.int64)
+    data = f[group]["data"]
+    if data.shape[0] != len(times) or data.ndim not in (3, 4):
+        raise EventFormatError(
+            f"/{group}/data must be (N, H, W) with N = len(t_us) = {len(times)}, found {data.shape}", path=path
+        )
+    return times, data
+
+
+def _spread(n: int, limit: int | None) -> np.ndarray:
+    if limit is None or n <= limit:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, limit)).astype(np.int64))
+
+
+def build_pairs(paths: Sequence[str | os.PathLike[str]], config: PairsConfig = PairsConfig()) -> EdgePairs:
+    """Training pairs from evvpr HDF5 recordings (see the module notes).
+
+    Parameters
+    ----------
+    paths
+        Recordings with events and either ``/frames`` or ground-truth edges.
+    config
+        Representation, target and sampling settings.
+
+    Returns
+    -------
+    EdgePairs
+        All pairs, in file order then time order.
+
+    Raises
+    ------
+    EmptyRecordingError
+        If a file has no events, lacks the target group, or no pair can be formed
+        from all files together.
+    SensorSizeError
+        If the files' sensor sizes, or a target's size and the sensor's, differ.
+    """
+    import h5py
+
+    from evvpr.errors import SensorSizeError
+    from evvpr.io.h5 import H5Reader
+
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise ValueError("build_pairs needs at least one recording")
+    inputs, targets, times, index, records = [], [], [], [], []
+    size = None
+    for file_no, path in enumerate(paths):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: recording not found")
+        target_path = path if config.target == "canny" else edges_file(path, config)
+        if not target_path.is_file():
+            raise EmptyRecordingError(
+                f"target 'edges' needs /{config.edges_group} in the file or {target_path.name} beside it; found neither",
+                path=path,
+            )
+        with H5Reader(path) as reader, h5py.File(target_path, "r") as f, h5py.File(path, "r") as rec:
+            info = reader.info()
+            if info.n_events == 0:
+                raise EmptyRecordingError("has no events to make event images from", path=path)
+            if size is None:
+                size = reader.size
+            elif reader.size != size:
+                raise SensorSizeError(f"sensor {reader.size} differs from the first file's {size}", path=path)
+            t_target, data = _target_source(f, target_path, config)
+            if data.shape[1:3] != size.shape:
+                raise SensorSizeError(
+                    f"targets are {data.shape[1]}x{data.shape[2]}, the sensor is {size}", path=target_path
+                )
+            counts = np.array(
+                [np.subtract(*reader.find_window(t - config.dt_us, t + config.dt_us)[::-1]) for t in t_target.tolist()],
+                dtype=np.int64,
+            )
+            candidates = np.flatnonzero(counts >= config.min_events)[:: config.stride]
+            chosen = candidates[_spread(len(candidates), config.max_per_file)]
+            for i in chosen.tolist():
+                t = int(t_target[i])
+                events = reader.window(t - config.dt_us, t + config.dt_us)
+                inputs.append(
+                    represent_window(events, t, input_kind=config.input_kind, dt_us=config.dt_us, bins=config.bins)
+                )
+                raw = data[i]
+                edges = canny_edges(raw, config=config.canny) if config.target == "canny" else np.asarray(raw) > 0
+                targets.append(edges.astype(np.uint8))
+                times.append(t)
+                index.append(file_no)
+            records.append(
+                {
+                    "path": os.fspath(path),
+                    "targets_path": os.fspath(target_path),
+                    "size_bytes": path.stat().st_size,
+                    "sha256": _sha256(path),
+                    "n_events": info.n_events,
+                    "t_first_us": info.t_first_us,
+                    "t_last_us": info.t_last_us,
+                    "n_targets": int(len(t_target)),
+                    "n_pairs": int(len(chosen)),
+                    "condition": str(rec.attrs.get("condition", "")) or None,
+                }
+            )
+    if not times:
+        raise EmptyRecordingError(
+            f"no target time has {config.min_events} or more events in its window of +-{config.dt_us} us in "
+            f"{', '.join(map(str, paths))}"
+        )
+    manifest = {"pairs": config.to_dict(), "sensor": {"height": size.height, "width": size.width}, "files": records}
+    return EdgePairs(
+        np.stack(inputs).astype(np.float32, copy=False),
+        np.stack(targets),
+        np.asarray(times, np.int64),
+        np.asarray(index, np.int32),
+        tuple(os.fspath(p) for p in paths),
+        manifest,
+    )
+
+
+# ================================================================ sample times
+def sample_times(src_h5: str | os.PathLike[str], *, every_us: int, dt_us: int = 100_000) -> np.ndarray:
+    """Times every ``every_us`` whose window ``[t - dt_us, t + dt_us)`` lies in the recording.
+
+    The first time is ``t_first + dt_us`` (``t_first``: the first event); times go up to
+    ``t_last + 1 - dt_us``. A recording shorter than ``2 dt_us`` gets one time, its middle.
+    Use the reconstructor's window, ``recon.settings.get("dt_us", 0)`` (0 for frame
+    models such as ``canny-aps``).
+
+    Returns
+    -------
+    numpy.ndarray
+        int64 (N,), microseconds, increasing.
+    """
+    from evvpr.io.h5 import H5Reader
+
+    every_us, dt_us = int(every_us), int(dt_us)
+    if every_us < 1 or dt_us < 0:
+        raise ValueError(f"every_us must be positive and dt_us >= 0, found {every_us} and {dt_us}")
+    with H5Reader(src_h5) as reader:
+        info = reader.info()
+    if info.n_events == 0:
+        raise EmptyRecordingError("has no events", path=src_h5)
+    first, last = info.t_first_us + dt_us, info.t_last_us + 1 - dt_us
+    if last < first:
+        return np.array([(info.t_first_us + info.t_last_us) // 2], np.int64)
+    return np.arange(first, last + 1, every_us, dtype=np.int64)
+
+
+def load_times(path: str | os.PathLike[str]) -> np.ndarray:
+    """Sample times from a text file (one integer microsecond value per line; ``#``
+    comments and blank lines ignored) or a ``.npy`` file of integers. int64 (N,)."""
+    path = Path(path)
+    if path.suffix == ".npy":
+        values = np.load(path, allow_pickle=False)
+        if values.ndim != 1 or not np.issubdtype(values.dtype, np.integer):
+            raise EventFormatError(f"expected a 1-d integer array of microseconds, found {values.dtype} {values.shape}",
+                                   path=path)
+        return values.astype(np.int64)
+    out = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        try:
+            out.append(int(text))
+        except ValueError:
+            raise EventFormatError(
+                f"line {number}: expected an integer time in microseconds, found {text!r}", path=path
+            ) from None
+    return np.asarray(out, np.int64)
+
+
+# ======================================================= reconstructing files
+@dataclass(frozen=True)
+class EdgeOutput:
+    """What :func:`reconstruct_recording` wrote."""
+
+    path: Path
+    n_images: int
+    times_us: np.ndarray
+    height: int
+    width: int
+    model: str
+    seconds: float
+    png: bool
+
+
+def _interp_gps(gps, times: np.ndarray) -> dict[str, np.ndarray]:
+    out = {}
+    t = gps.t_us.astype(np.float64)
+    for key in ("lat_deg", "lon_deg", "easting_m", "northing_m"):
+        values = getattr(gps, key).astype(np.float64)
+        out[key] = (
+            np.interp(times.astype(np.float64), t, values, left=np.nan, right=np.nan)
+            if len(t) else np.full(len(times), np.nan)
+        )
+    return out
+
+
+def _prepare_destination(dst: Path, overwrite: bool) -> tuple[Path, bool]:
+    """A temporary sibling of ``dst`` to write into, and whether ``dst`` is an HDF5 file."""
+    is_h5 = dst.suffix.lower() in (".h5", ".hdf5")
+    if (dst.exists() or dst.is_symlink()) and not overwrite:
+        raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=dst)
+    if not dst.parent.is_dir():
+        raise FileNotFoundError(f"{dst.parent}: output folder does not exist")
+    if is_h5:
+        fd, name = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".part", dir=dst.parent)
+        os.close(fd)
+        return Path(name), True
+    return Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".part", dir=dst.parent)), False
+
+
+def _commit_destination(tmp: Path, dst: Path, is_h5: bool) -> None:
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, (0o666 if is_h5 else 0o777) & ~umask)
+    if is_h5 or not dst.exists():
+        if dst.is_dir() and is_h5:
+            raise DestinationExistsError("is a folder, not an HDF5 file", path=dst)
+        os.replace(tmp, dst)
+        return
+    old = dst.with_name(f".{dst.name}.old-{os.getpid()}")  # folder: move the old one aside first
+    os.replace(dst, old)
+    os.replace(tmp, dst)
+    shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink(missing_ok=True)
+
+
+def reconstruct_recording(
+    src_h5: str | os.PathLike[str],
+    dst: str | os.PathLike[str],
+    *,
+    model: Any,
+    times_us: Sequence[int] | np.ndarray,
+    progress: Callable[[int, int], None] | None = None,
+    batch_size: int = 4,
+    overwrite: bool = False,
+    png: bool | None = None,
+) -> EdgeOutput:
+    """Edge images of a recording at given times.
+
+    Parameters
+    ----------
+    src_h5
+        An evvpr (or DSEC) HDF5 recording (``evvpr convert`` writes one from any format).
+    dst
+        ``*.h5`` / ``*.hdf5``: one HDF5 file. Any other path: a new folder holding
+        ``edges.h5``, one PNG per time (``000000.png``, ...) and ``edges.csv``
+        (index, file, t_us and, when the recording has GPS, the position).
+    model
+        A registry name (``evreconnet-c``, ``canny-aps``, ...), a checkpoint path, or a
+        loaded :class:`~evvpr.edges.registry.Reconstructor`.
+    times_us
+        Sample times, integer microseconds (see :func:`sample_times`, :func:`load_times`).
+        Event models use the window ``[t - dt_us, t + dt_us)`` of the model's
+        ``dt_us``; ``canny-aps`` uses the frame nearest to ``t``.
+    progress
+        Called as ``progress(done, total)`` after each batch.
+    batch_size
+        Times read and reconstructed together; bounds memory.
+    overwrite
+        Replace ``dst`` if it exists.
+    png
+        Write PNGs (default: True for a folder; a ``.h5`` destination never has PNGs).
+
+    Returns
+    -------
+    EdgeOutput
+
+    Notes
+    -----
+    HDF5 layout: ``/edges/t_us`` int64 (N,), ``/edges/data`` uint8 (N, H, W) with the
+    edge probability times 255 (rounded), ``/edges/n_events`` int64 (N,) events in
+    each window (``/edges/frame_t_us`` instead for frame models); with GPS in the
+    source, ``/edges/lat_deg``, ``lon_deg``, ``easting_m``, ``northing_m`` linearly
+    interpolated at ``t_us`` (NaN outside the GPS span) and the source's ``/gps``
+    group copied. Root attributes: ``layout = "evvpr-edges"``, ``height``,
+    ``width``, ``model``, ``input_kind``, ``settings`` (JSON), ``source_file``,
+    ``evvpr_version``.
+
+    Raises
+    ------
+    EmptyRecordingError
+        If the recording has no events (event models) or no frames (frame models).
+    DestinationExistsError
+        If ``dst`` exists and ``overwrite`` is False.
+    """
+    import json
+
+    import h5py
+
+    from evvpr import __version__
+    from evvpr.edges.registry import load_reconstructor
+    from evvpr.io.h5 import H5Reader
+
+    started = time.perf_counter()
+    src_h5, dst = Path(src_h5), Path(dst)
+    recon = load_reconstructor(model) if isinstance(model, (str, os.PathLike)) else model
+    times = np.asarray(times_us)
+    if times.ndim != 1 or (times.size and not np.issubdtype(times.dtype, np.integer)):
+        raise TypeError(f"times_us must be a 1-d array of integer microseconds, found {times.dtype} {times.shape}")
+    times = times.astype(np.int64)
+    if len(times) == 0:
+        raise ValueError("no sample times given")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be positive, found {batch_size}")
+
+    with H5Reader(src_h5) as reader, h5py.File(src_h5, "r") as source:
+        size = reader.size
+        info = reader.info()
+        is_frames = recon.input_kind == "aps"
+        if is_frames:
+            if "frames" not in source or source["frames"]["t_us"].shape[0] == 0:
+                raise EmptyRecordingError(f"model {recon.name!r} needs intensity frames; the file has none", path=src_h5)
+            frame_t = source["frames"]["t_us"][()].astype(np.int64)
+            frame_data = source["frames"]["data"]
+            height, width = frame_data.shape[1:3]
+        else:
+            if info.n_events == 0:
+                raise EmptyRecordingError("has no events to reconstruct edges from", path=src_h5)
+            height, width = size.shape
+        gps = reader.gps()
+        tmp, is_h5 = _prepare_destination(dst, overwrite)
+        write_png = (not is_h5) if png is None else (bool(png) and not is_h5)
+        h5_path = tmp if is_h5 else tmp / "edges.h5"
+        try:
+            with h5py.File(h5_path, "w") as out:
+                out.attrs.update(
+                    {
+                        "layout": EDGES_LAYOUT,
+                        "height": height,
+                        "width": width,
+                        "model": recon.name,
+                        "input_kind": recon.input_kind,
+                        "settings": json.dumps(recon.settings, default=str),
+                        "source_file": os.fspath(src_h5),
+                        "evvpr_version": __version__,
+                    }
+                )
+                group = out.create_group("edges")
+                group.create_dataset("t_us", data=times)
+                data = group.create_dataset(
+                    "data", (len(times), height, width), np.uint8, chunks=(1, height, width),
+                    compression="gzip", compression_opts=1,
+                )
+                side = group.create_dataset("frame_t_us" if is_frames else "n_events", (len(times),), np.int64)
+                if gps is not None and len(gps):
+                    for key, values in _interp_gps(gps, times).items():
+                        group.create_dataset(key, data=values)
+                    source.copy(source["gps"], out, "gps")
+                for start in range(0, len(times), batch_size):
+                    chunk = times[start : start + batch_size]
+                    if is_frames:
+                        nearest = _nearest(frame_t, chunk)
+                        batch = np.stack([frame_data[int(i)] for i in nearest])
+                        side[start : start + len(chunk)] = frame_t[nearest]
+                    else:
+                        dt, bins = int(recon.settings["dt_us"]), int(recon.settings.get("bins", 10))
+                        items, counts = [], []
+                        for t in chunk.tolist():
+                            events = reader.window(t - dt, t + dt)
+                            counts.append(len(events))
+                            items.append(represent_window(events, t, input_kind=recon.input_kind, dt_us=dt, bins=bins))
+                        batch = np.stack(items)
+                        side[start : start + len(chunk)] = counts
+                    edges = np.asarray(recon(batch), np.float32)
+                    images = np.rint(np.clip(edges, 0.0, 1.0) * 255.0).astype(np.uint8)
+                    data[start : start + len(chunk)] = images
+                    if write_png:
+                        _write_pngs(tmp, start, images)
+                    if progress is not None:
+                        progress(start + len(chunk), len(times))
+            if not is_h5:
+                _write_index(tmp / "edges.csv", times, write_png, gps)
+            _commit_destination(tmp, dst, is_h5)
+        except BaseException:
+            if tmp.is_dir():
+                shutil.rmtree(tmp, ignore_errors=True)
+            else:
+                tmp.unlink(missing_ok=True)
+            raise
+    return EdgeOutput(dst, len(times), times, int(height), int(width), recon.name,
+                      time.perf_counter() - started, write_png)
+
+
+def _nearest(sorted_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index of the element of ``sorted_t`` nearest each ``t`` (ties to the earlier)."""
+    right = np.clip(np.searchsorted(sorted_t, t, side="left"), 0, len(sorted_t) - 1)
+    left = np.clip(right - 1, 0, len(sorted_t) - 1)
+    return np.where(np.abs(sorted_t[left] - t) <= np.abs(sorted_t[right] - t), left, right)
+
+
+def _write_pngs(folder: Path, start: int, images: np.ndarray) -> None:
+    import cv2
+
+    for k, image in enumerate(images):
+        name = folder / f"{start + k:06d}.png"
+        if not cv2.imwrite(os.fspath(name), image):
+            raise OSError(f"{name}: could not write the PNG")
+
+
+def _write_index(path: Path, times: np.ndarray, with_png: bool, gps) -> None:
+    positions = _interp_gps(gps, times) if gps is not None and len(gps) else None
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        header = ["index", "file", "t_us"] + (["lat_deg", "lon_deg", "easting_m", "northing_m"] if positions else [])
+        writer.writerow(header)
+        for i, t in enumerate(times.tolist()):
+            row = [i, f"{i:06d}.png" if with_png else "", t]
+            if positions:
+                row += [repr(float(positions[k][i])) for k in ("lat_deg", "lon_deg", "easting_m", "northing_m")]
+            writer.writerow(row)
+
+
+def read_edges(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """An edge file written by :func:`reconstruct_recording` (or the ``edges.h5`` of its
+    folder), in memory: ``t_us``, ``data`` (uint8 N, H, W), the per-image columns, and
+    ``attrs``."""
+    import h5py
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "edges.h5"
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise EventFormatError(f"not a readable HDF5 file ({exc})", path=path) from None
+    with f:
+        if f.attrs.get("layout") != EDGES_LAYOUT or "edges" not in f:
+            raise EventFormatError(f"expected an edge file (root attribute layout = {EDGES_LAYOUT!r})", path=path)
+        out: dict[str, Any] = {key: f["edges"][key][()] for key in f["edges"]}
+        out["attrs"] = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    return out

@@ -1,0 +1,280 @@
+"""The registry of edge reconstructors: event or frame inputs to edge maps.
+
+Each entry is a frozen :class:`ReconstructorSpec`; its ``load`` returns an object
+following the :class:`Reconstructor` protocol. Built in:
+
+- ``evreconnet-c``: Ev-ReconNet-C (:mod:`evvpr.edges.unet`) on the event image,
+  with the checkpoint shipped in ``evvpr/edges/weights/`` (trained by
+  ``experiments/train_evreconnet_c``);
+- ``canny-aps``: Canny on the APS frame, the frame-camera baseline;
+- ``evreconnet-s``: the spiking network of :mod:`evvpr.snn.reconstruct`, listed
+  lazily (imported on first use) when that module is installed.
+
+Other modules add entries with ``RECONSTRUCTORS.register(ReconstructorSpec(...))``
+(``load`` may be a ``"module:function"`` string, imported on first use), and other
+packages through the entry-point group ``evvpr.edge_reconstructors``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from evvpr.registry import Registry
+
+__all__ = [
+    "INPUT_KINDS",
+    "Reconstructor",
+    "ReconstructorSpec",
+    "RECONSTRUCTORS",
+    "UNetReconstructor",
+    "SHIPPED_WEIGHTS",
+    "load_reconstructor",
+]
+
+#: What a reconstructor takes: Ev-ReconNet's event image (N, 1, H, W) float32, its event
+#: tensor (N, T, H, W) float32, or intensity frames (N, H, W) uint8.
+INPUT_KINDS = ("event_image", "event_tensor", "aps")
+
+#: The checkpoint of ``evreconnet-c`` shipped with evvpr (``.safetensors`` + ``.json``).
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "evreconnet_c"
+
+
+@runtime_checkable
+class Reconstructor(Protocol):
+    """What :meth:`ReconstructorSpec.load` returns.
+
+    Attributes
+    ----------
+    name
+        Registry name (or checkpoint path) it was loaded as.
+    input_kind
+        One of :data:`INPUT_KINDS`.
+    settings
+        JSON-serialisable settings recorded with its outputs (window ``dt_us`` and
+        ``bins`` for event inputs, Canny thresholds, ...).
+    """
+
+    name: str
+    input_kind: str
+
+    @property
+    def settings(self) -> dict[str, Any]: ...
+
+    def __call__(self, batch: np.ndarray) -> np.ndarray:
+        """Edge probabilities, float32 (N, H, W) in [0, 1], of a batch of inputs."""
+        ...
+
+
+@dataclass(frozen=True)
+class ReconstructorSpec:
+    """One edge reconstructor.
+
+    Parameters
+    ----------
+    name
+        Registry key, the value of ``evvpr edges --model``.
+    description
+        One line for ``--help``.
+    input_kind
+        One of :data:`INPUT_KINDS`.
+    load
+        ``load(weights=None, **options) -> Reconstructor``; ``weights`` is a checkpoint
+        path replacing the default one. A ``"module:function"`` string is imported on
+        first use.
+    weights
+        Where the default weights come from (for listings).
+    """
+
+    name: str
+    description: str
+    input_kind: str
+    load: Callable[..., Reconstructor] | str
+    weights: str = ""
+
+    def __post_init__(self) -> None:
+        if self.input_kind not in INPUT_KINDS:
+            raise ValueError(f"input_kind must be one of {INPUT_KINDS}, found {self.input_kind!r}")
+
+    def build(self, weights: str | os.PathLike[str] | None = None, **options: Any) -> Reconstructor:
+        """Call :attr:`load` (importing it first if it is a string)."""
+        load = self.load
+        if isinstance(load, str):
+            module, _, attr = load.partition(":")
+            load = getattr(importlib.import_module(module), attr)
+        return load(weights=weights, **options)
+
+
+RECONSTRUCTORS: Registry[ReconstructorSpec] = Registry(
+    "edge reconstructor", entry_point_group="evvpr.edge_reconstructors"
+)
+
+
+class UNetReconstructor:
+    """An :class:`~evvpr.edges.unet.EdgeUNet` behind the :class:`Reconstructor` protocol.
+
+    Parameters
+    ----------
+    model
+        The network (put in eval mode; dropout off).
+    name
+        Name recorded with outputs.
+    input_kind
+        ``"event_image"`` (Ev-ReconNet-C) or ``"event_tensor"``.
+    dt_us, bins
+        The representation window (half-width, microseconds) and time bins the model
+        was trained with.
+    batch_size
+        Images per forward pass. On CPU one image at a time is fastest
+        (``benchmarks/bench_edges.py``: larger batches overflow the caches).
+    device
+        torch device. The model runs in channels-last memory layout (1.3x faster on
+        CPU than the default layout, same results to float rounding).
+    """
+
+    def __init__(
+        self,
+        model,
+        *,
+        name: str = "evreconnet-c",
+        input_kind: str = "event_image",
+        dt_us: int = 100_000,
+        bins: int = 10,
+        batch_size: int = 1,
+        device: str = "cpu",
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        import torch
+
+        self.model = model.to(device, memory_format=torch.channels_last).eval()
+        self.name = name
+        self.input_kind = input_kind
+        self.dt_us = int(dt_us)
+        self.bins = int(bins)
+        self.batch_size = int(batch_size)
+        self.device = torch.device(device)
+        self.metadata = dict(metadata or {})
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        return {
+            "dt_us": self.dt_us,
+            "bins": self.bins,
+            "architecture": self.model.config.to_dict(),
+            "git": self.metadata.get("git"),
+            "sha256": self.metadata.get("sha256"),
+        }
+
+    def __call__(self, batch: np.ndarray) -> np.ndarray:
+        import torch
+
+        batch = np.asarray(batch, dtype=np.float32)
+        if batch.ndim == 3:
+            batch = batch[:, None]
+        out = np.empty((batch.shape[0], *batch.shape[2:]), np.float32)
+        with torch.inference_mode():
+            for i in range(0, len(batch), self.batch_size):
+                x = torch.from_numpy(batch[i : i + self.batch_size]).to(self.device)
+                x = x.contiguous(memory_format=torch.channels_last)
+                out[i : i + len(x)] = torch.sigmoid(self.model(x))[:, 0].cpu().numpy()
+        return out
+
+
+def _load_unet(weights: str | os.PathLike[str] | None = None, *, name: str = "evreconnet-c", **options: Any):
+    from evvpr.edges.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
+
+    path = SHIPPED_WEIGHTS if weights is None else Path(weights)
+    if weights is None and not checkpoint_paths(path)[0].is_file():
+        raise CheckpointError(
+            "evvpr ships no evreconnet-c weights in this installation; train them with "
+            "`evvpr train-edges experiments/train_evreconnet_c/config.toml` and pass the checkpoint path",
+            path=checkpoint_paths(path)[0],
+        )
+    checkpoint = load_checkpoint(path)
+    representation = checkpoint.config.get("input", {})
+    return UNetReconstructor(
+        checkpoint.model,
+        name=name,
+        input_kind=representation.get("kind", "event_image"),
+        dt_us=representation.get("dt_us", 100_000),
+        bins=representation.get("bins", 10),
+        metadata=checkpoint.config,
+        **options,
+    )
+
+
+def _load_canny(weights: str | os.PathLike[str] | None = None, **options: Any):
+    from evvpr.edges.canny import CannyAps, CannyConfig
+
+    if weights is not None:
+        raise ValueError("canny-aps has no weights")
+    return CannyAps(CannyConfig(**options))
+
+
+def load_reconstructor(model: str | os.PathLike[str], **options: Any) -> Reconstructor:
+    """A reconstructor by registry name, or an Ev-ReconNet-C checkpoint by path.
+
+    Parameters
+    ----------
+    model
+        A name in :data:`RECONSTRUCTORS` (``evreconnet-c``, ``canny-aps``, ...), or the
+        path of a checkpoint (``NAME``, ``NAME.safetensors`` or ``NAME.json``).
+    options
+        Passed to the spec's ``load`` (``batch_size``, ``device``, Canny thresholds ...).
+
+    Raises
+    ------
+    RegistryError
+        If ``model`` is neither a known name nor an existing checkpoint; the message
+        lists the names.
+    """
+    from evvpr.edges.checkpoint import checkpoint_paths
+
+    if isinstance(model, str) and model in RECONSTRUCTORS:
+        return RECONSTRUCTORS.get(model).build(**options)
+    st_path, json_path = checkpoint_paths(model)
+    if st_path.is_file() or json_path.is_file():
+        return _load_unet(model, name=os.fspath(model), **options)
+    return RECONSTRUCTORS.get(os.fspath(model)).build(**options)  # raises, listing the names
+
+
+def _register_builtins() -> None:
+    RECONSTRUCTORS.register(
+        ReconstructorSpec(
+            "evreconnet-c",
+            "Ev-ReconNet-C: U-Net on the event image (|ON - OFF| counts, standardised)",
+            "event_image",
+            _load_unet,
+            "evvpr/edges/weights/evreconnet_c (trained on the synthetic world)",
+        )
+    )
+    RECONSTRUCTORS.register(
+        ReconstructorSpec(
+            "canny-aps",
+            "Canny edges of the APS (or video) frame nearest each time: the frame-camera baseline",
+            "aps",
+            _load_canny,
+        )
+    )
+    # Ev-ReconNet-S lives in evvpr.snn (JAX); listed here lazily so that its name works
+    # without importing it first. evvpr.snn.reconstruct registers the same entry when
+    # imported and skips it when present.
+    if (Path(__file__).resolve().parents[1] / "snn" / "reconstruct.py").is_file():
+        RECONSTRUCTORS.register(
+            ReconstructorSpec(
+                "evreconnet-s",
+                "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the event tensor (T bins)",
+                "event_tensor",
+                "evvpr.snn.reconstruct:load_snn_reconstructor",
+                "evvpr/edges/weights/evreconnet_s (converted from evreconnet-c, retrained on the synthetic world)",
+            )
+        )
+
+
+_register_builtins()

@@ -1,0 +1,163 @@
+"""Train Ev-ReconNet-C on the synthetic world, ship it, and score it per condition.
+
+Straight line: build five tiny synthetic worlds (seeds 1-3 train, 4 validates, 5 is
+the held-out test world), train with ``config.toml``, copy the best checkpoint to
+``evvpr/edges/weights/evreconnet_c`` (with ``--ship``), then reconstruct the edges of
+every traverse of the test world with ``evreconnet-c`` and ``canny-aps`` through
+:func:`evvpr.edges.data.reconstruct_recording` (what ``evvpr edges`` runs) and score
+them against the world's ground-truth edges with MS-SSIM (Table IV of the paper).
+Results go to ``results.json`` beside this file.
+
+Usage (from the repository root)::
+
+    uv run python experiments/train_evreconnet_c/run.py --ship
+    uv run python experiments/train_evreconnet_c/run.py --skip-train   # score the shipped model
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from importlib.metadata import version
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+WORK = ROOT / "out" / "train_evreconnet_c"
+TRAIN_SEEDS, VAL_SEED, TEST_SEED = (1, 2, 3), 4, 5
+
+
+def make_worlds() -> dict[int, Path]:
+    from sim.scenes.world import synth
+
+    folders = {}
+    for seed in (*TRAIN_SEEDS, VAL_SEED, TEST_SEED):
+        folder = WORK / "worlds" / f"seed{seed}"
+        if not (folder / "manifest.json").is_file():
+            start = time.perf_counter()
+            synth(folder, size="tiny", seed=seed, overwrite=True)
+            print(f"world seed {seed}: {time.perf_counter() - start:.0f} s", flush=True)
+        folders[seed] = folder
+    return folders
+
+
+def _relative(value):
+    """Paths inside the repository written relative to its root (the shipped JSON travels)."""
+    if isinstance(value, dict):
+        return {k: _relative(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_relative(v) for v in value]
+    if isinstance(value, str) and value.startswith(os.fspath(ROOT) + os.sep):
+        return os.path.relpath(value, ROOT)
+    return value
+
+
+def score_test_world(folder: Path, model) -> dict:
+    from evvpr.edges.data import read_edges, reconstruct_recording
+    from evvpr.metrics.ssim import ms_ssim
+
+    manifest = json.loads((folder / "manifest.json").read_text())
+    rows = {}
+    for traverse in manifest["traverses"]:
+        src = folder / traverse["file"]
+        with h5py.File(folder / traverse["edges_file"], "r") as f:
+            t_us, truth = f["edges/t_us"][()], f["edges/data"][()].astype(np.float64)
+        row = {"condition": traverse["condition"], "images": int(len(t_us))}
+        for name, recon in (("evreconnet-c", model), ("canny-aps", "canny-aps")):
+            dst = WORK / "test_edges" / f"{traverse['name']}_{name}.h5"
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            start = time.perf_counter()
+            reconstruct_recording(src, dst, model=recon, times_us=t_us, overwrite=True)
+            seconds = time.perf_counter() - start
+            edges = read_edges(dst)["data"].astype(np.float64) / 255.0
+            scores = ms_ssim(edges, truth, data_range=1.0, reduction="none")
+            row[name] = float(np.mean(scores))
+            row[f"{name}_seconds_per_image"] = seconds / len(t_us)
+        rows[traverse["name"]] = row
+        print(f"{traverse['name']:10s} evreconnet-c {row['evreconnet-c']:.3f}  canny-aps {row['canny-aps']:.3f}",
+              flush=True)
+    means = {name: float(np.mean([r[name] for r in rows.values()])) for name in ("evreconnet-c", "canny-aps")}
+    return {"per_traverse": rows, "mean": means}
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "torch": version("torch"), "numpy": version("numpy")}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ship", action="store_true", help="copy the best checkpoint into evvpr/edges/weights/")
+    parser.add_argument("--skip-train", action="store_true", help="score the shipped model without training")
+    args = parser.parse_args()
+
+    import torch
+
+    from evvpr.edges.checkpoint import export_checkpoint, read_checkpoint_config
+    from evvpr.edges.registry import SHIPPED_WEIGHTS, load_reconstructor
+    from evvpr.edges.train import train_edges
+
+    torch.set_num_threads(1)  # the training config asks for one thread too
+    started = time.perf_counter()
+    folders = make_worlds()
+    world_seconds = time.perf_counter() - started
+    training = None
+    if not args.skip_train:
+        result = train_edges(HERE / "config.toml")
+        training = {
+            "seconds": result.seconds,
+            "best_epoch": result.best_epoch,
+            "best_val_ms_ssim": result.best_score,
+            "history": result.history,
+            "n_train_pairs": result.n_train,
+            "n_val_pairs": result.n_val,
+        }
+        print(f"trained in {result.seconds:.0f} s; best epoch {result.best_epoch}, "
+              f"validation MS-SSIM {result.best_score:.3f}", flush=True)
+        best = result.best
+        if args.ship:
+            config = read_checkpoint_config(best)
+            best = export_checkpoint(
+                best, SHIPPED_WEIGHTS,
+                data=_relative(config["data"]),
+                command="uv run python experiments/train_evreconnet_c/run.py --ship",
+            )
+            print(f"shipped {best}", flush=True)
+        model = load_reconstructor(best)
+    else:
+        model = load_reconstructor("evreconnet-c")
+    scores = score_test_world(folders[TEST_SEED], model)
+    print(f"mean over conditions: evreconnet-c {scores['mean']['evreconnet-c']:.3f}, "
+          f"canny-aps {scores['mean']['canny-aps']:.3f}")
+    out = {
+        "command": "uv run python experiments/train_evreconnet_c/run.py" + (" --ship" if args.ship else "")
+        + (" --skip-train" if args.skip_train else ""),
+        "worlds": {"train_seeds": TRAIN_SEEDS, "val_seed": VAL_SEED, "test_seed": TEST_SEED, "size": "tiny",
+                   "seconds": world_seconds},
+        "training": training,
+        "test": scores,
+        "target": "evreconnet-c >= 0.80 MS-SSIM averaged over conditions, above canny-aps in the over-exposed "
+                  "(daytime) and night conditions",
+        "seconds": time.perf_counter() - started,
+        "machine": machine(),
+    }
+    (HERE / "results.json").write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {HERE / 'results.json'}")
+
+
+if __name__ == "__main__":
+    main()
