@@ -182,6 +182,32 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_edges(args: argparse.Namespace) -> int:
+    from evvpr.edges import load_reconstructor, reconstruct_recording
+    from evvpr.sampling import resolve_sample_times
+
+    reconstructor = load_reconstructor(args.model)
+    times = resolve_sample_times(args.input, times=args.times, every=args.every,
+                                 dt_us=int(reconstructor.settings.get("dt_us", 0)) or 1,
+                                 unit=args.times_unit)
+    with _count_progress("edges") as progress:
+        out = reconstruct_recording(
+            args.input, args.output, model=reconstructor, times_us=times, overwrite=args.overwrite,
+            progress=None if progress is None else (lambda done, total: progress(args.model, done, total)),
+        )
+    print(f"wrote {out.path}: {out.n_images} edge images of {out.height}x{out.width} by {out.model} "
+          f"in {out.seconds:.1f} s")
+    return 0
+
+
+def _cmd_train_edges(args: argparse.Namespace) -> int:
+    from evvpr.edges.train import load_train_config, train_edges
+
+    result = train_edges(load_train_config(args.config, resume=args.resume))
+    print(f"best checkpoint {result.best} (epoch {result.best_epoch}, validation score {result.best_score:.4f})")
+    return 0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from sim.scenes import synth
 
@@ -272,6 +298,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="background-activity filter window (bare flag: 2000 us)")
     p.add_argument("--baf-connectivity", type=int, choices=[4, 8], default=8)
     p.add_argument("--overwrite", action="store_true")
+
+    from evvpr.edges.registry import RECONSTRUCTORS
+
+    p = add("edges", _cmd_edges, "edge images of a recording at sample times")
+    p.add_argument("input", help="evvpr HDF5 recording")
+    p.add_argument("output", help="OUT.h5, or a folder for edges.h5 + PNGs + edges.csv")
+    p.add_argument("--model", default="evreconnet-c",
+                   help=f"reconstructor ({', '.join(RECONSTRUCTORS.names())}) or a checkpoint path")
+    when = p.add_mutually_exclusive_group(required=True)
+    when.add_argument("--times", metavar="FILE|gps", help="sample times from a text file, or the GPS fixes")
+    when.add_argument("--every", metavar="DURATION", help="regular sample times, e.g. 1s or 250ms")
+    p.add_argument("--times-unit", choices=["auto", "s", "us"], default="auto", help="unit of the times file")
+    p.add_argument("--overwrite", action="store_true")
+
+    p = add("train-edges", _cmd_train_edges, "train an edge reconstructor from a TOML config")
+    p.add_argument("config", help="CONFIG.toml (see experiments/train_evreconnet_c/config.toml)")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in out_dir")
 
     from sim.frames import UPSAMPLE_MODES
     from sim.pixel import PRESETS

@@ -118,3 +118,28 @@ def test_represent_and_denoise_commands(tmp_path, capsys):
     assert f"kept {kept:,} of 200,000 events" in text and 0 < kept < 200_000
     out = run("represent", str(src), str(tmp_path / "x.npz"), "--kind", "nope", "--every", "1s")
     assert out.returncode == 2 and "invalid choice" in out.stderr
+
+
+def test_edges_on_real_recording_and_simulated_video(real_file, tmp_path, capsys):
+    from evvpr.edges import read_edges
+
+    rec = tmp_path / "dvx.h5"
+    assert main(["convert", str(real_file("dvxplorer_320x240.aedat4")), str(rec)]) == 0
+    out = tmp_path / "dvx_edges.h5"
+    assert main(["edges", str(rec), str(out), "--every", "100ms"]) == 0
+    with H5Reader(rec) as reader:
+        info = reader.info()
+    edges = read_edges(out)
+    times, images = edges["t_us"], edges["data"]
+    # Windows of +-0.1 s every 0.1 s inside a 0.59 s recording: t_first + 0.1 s ... t_last - 0.1 s.
+    expected = np.arange(info.t_first_us + 100_000, info.t_last_us + 1 - 100_000 + 1, 100_000)
+    assert np.array_equal(times, expected)
+    assert images.shape == (len(expected), 240, 320)
+
+    video = tmp_path / "drive.h5"
+    assert main(["simulate", str(real_file("drive_346x260.mp4")), str(video), "--preset", "ideal"]) == 0
+    out = tmp_path / "drive_edges"
+    assert main(["edges", str(video), str(out), "--model", "canny-aps", "--every", "40ms"]) == 0
+    assert "edge images of 260x346 by canny-aps" in capsys.readouterr().out
+    pngs = sorted(out.glob("*.png"))
+    assert len(pngs) >= 4 and (out / "edges.csv").is_file()
