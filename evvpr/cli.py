@@ -117,8 +117,11 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from evvpr.pipeline import demo
 
-    for summary in demo(args.outdir, seed=args.seed):
-        _print_summary(summary)
+    with _count_progress("demo") as progress:
+        report = demo(args.outdir, seed=args.seed, size=args.size, progress=progress,
+                      conditions=args.conditions.split(",") if args.conditions else None)
+    for line in report.lines():
+        print(line)
     return 0
 
 
@@ -342,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("demo", _cmd_demo, "run the built-in pipeline on synthetic data")
     p.add_argument("outdir", nargs="?", default="evvpr_demo", help="output folder (default: ./evvpr_demo)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", default="tiny", help="synthetic world size (default tiny)")
+    p.add_argument("--conditions", metavar="A,B,...", help="traverse conditions (default: all six)")
     return parser
 
 

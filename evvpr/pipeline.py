@@ -7,7 +7,7 @@ returns a small summary that the CLI prints.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,7 +20,7 @@ from evvpr.io.formats import open_source
 from evvpr.io.gps import attach_gps
 from evvpr.io.source import Chunk, Gps
 
-__all__ = ["Summary", "convert", "summarise", "demo"]
+__all__ = ["Summary", "convert", "summarise", "edge_scores", "DemoReport", "demo"]
 
 
 @dataclass
@@ -144,37 +144,93 @@ def summarise(
     return summary
 
 
-def moving_bars(size: SensorSize, duration_us: int, *, rng: np.random.Generator, rate_hz: float = 2e6) -> Events:
-    """A small synthetic recording: two bars sweeping across the sensor plus 5 % noise.
+def edge_scores(world: str | os.PathLike[str], models: dict[str, Any], work_dir: str | os.PathLike[str], *,
+                progress: Callable[[str, int, int], None] | None = None) -> dict[str, dict[str, float]]:
+    """MS-SSIM of edge reconstructors against a synthetic world's ground-truth edges.
 
-    Each bar's leading edge emits ON events and its trailing edge OFF events.
+    Parameters
+    ----------
+    world
+        Folder written by :func:`sim.scenes.synth`.
+    models
+        Display name -> registry name, checkpoint path or loaded reconstructor.
+    work_dir
+        Where the edge images are written (``<traverse>_<name>.h5``).
+
+    Returns
+    -------
+    dict
+        Traverse name -> {"condition": ..., model name: mean MS-SSIM over its places}.
     """
-    n = int(rate_hz * duration_us / 1e6)
-    t = np.sort(rng.integers(0, duration_us, n)).astype(np.int64)
-    phase = t / duration_us
-    bar = rng.integers(0, 2, n)
-    edge = rng.integers(0, 2, n)
-    width = size.width // 8
-    x = np.where(bar == 0, phase * size.width, (1 - phase) * size.width) + edge * width
-    y = rng.integers(0, size.height, n)
-    noise = rng.random(n) < 0.05
-    x = np.where(noise, rng.integers(0, size.width, n), x).astype(np.int64) % size.width
-    p = np.where(noise, rng.integers(0, 2, n), 1 - edge)
-    return Events.from_arrays(t, x, y, p, size)
+    import h5py
+
+    from evvpr.edges import read_edges, reconstruct_recording
+    from evvpr.metrics.ssim import ms_ssim
+    from sim.scenes import Manifest
+
+    manifest = Manifest.load(world)
+    work_dir = Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    rows: dict[str, dict[str, float]] = {}
+    for k, traverse in enumerate(manifest.traverses):
+        name = traverse["name"]
+        with h5py.File(manifest.edges_file(name), "r") as f:
+            times, truth = f["edges/t_us"][()], f["edges/data"][()].astype(np.float64)
+        row: dict[str, Any] = {"condition": traverse["condition"]}
+        for label, model in models.items():
+            dst = work_dir / f"{name}_{label}.h5"
+            reconstruct_recording(manifest.file(name), dst, model=model, times_us=times, overwrite=True)
+            edges = read_edges(dst)["data"].astype(np.float64) / 255.0
+            row[label] = float(np.mean(ms_ssim(edges, truth, data_range=1.0, reduction="none")))
+        rows[name] = row
+        if progress is not None:
+            progress("edges", k + 1, len(manifest.traverses))
+    return rows
 
 
-def demo(outdir: str | os.PathLike[str], *, seed: int = 0) -> list[Summary]:
-    """The built-in end-to-end job on synthetic data; returns what it wrote.
+@dataclass
+class DemoReport:
+    """What :func:`demo` produced."""
 
-    Writes a synthetic DAVIS346 recording to ``outdir/demo.h5`` (replacing an earlier
-    demo output) and summarises it read back from disk.
+    outdir: Path
+    traverses: list[dict[str, Any]]
+    edge_scores: dict[str, dict[str, float]]
+    seconds: float
+
+    def lines(self) -> list[str]:
+        out = [f"synthetic world in {self.outdir / 'world'}: {len(self.traverses)} traverses"]
+        for t in self.traverses:
+            out.append(f"  {t['name']:8s} {t['n_events']:>9,} events  {t['n_frames']:>3} APS frames  "
+                       f"{t['n_gps']:>4} GPS fixes")
+        models = [k for k in next(iter(self.edge_scores.values()), {}) if k != "condition"]
+        out.append("edge reconstruction, MS-SSIM against the ground-truth edges:")
+        out.append("  " + f"{'traverse':10s}" + "".join(f"{m:>14s}" for m in models))
+        for name, row in self.edge_scores.items():
+            out.append("  " + f"{name:10s}" + "".join(f"{row[m]:14.3f}" for m in models))
+        means = {m: np.mean([row[m] for row in self.edge_scores.values()]) for m in models}
+        out.append("  " + f"{'mean':10s}" + "".join(f"{means[m]:14.3f}" for m in models))
+        out.append(f"finished in {self.seconds:.0f} s; outputs in {self.outdir}")
+        return out
+
+
+def demo(outdir: str | os.PathLike[str], *, seed: int = 0, size: str = "tiny",
+         conditions: Sequence[str] | None = None,
+         progress: Callable[[str, int, int], None] | None = None) -> DemoReport:
+    """The built-in end-to-end job on the synthetic world.
+
+    Builds the seeded synthetic world (``outdir/world``, replacing an earlier demo
+    run), then reconstructs edges of every traverse at its places with the shipped
+    ``evreconnet-c`` and with ``canny-aps`` and scores them against the ground truth.
     """
+    import time
+
+    from sim.scenes import synth
+
+    started = time.perf_counter()
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
-    size = SensorSize(260, 346)
-    events = moving_bars(size, 2_000_000, rng=np.random.default_rng(seed))
-    path = outdir / "demo.h5"
-    with h5.H5Writer(path, size, sensor="synthetic moving bars", overwrite=True) as writer:
-        for start in range(0, len(events), 500_000):
-            writer.append(events[start : start + 500_000])
-    return [summarise(path)]
+    manifest = synth(outdir / "world", size=size, seed=seed, conditions=conditions, overwrite=True,
+                     progress=progress)
+    scores = edge_scores(outdir / "world", {"evreconnet-c": "evreconnet-c", "canny-aps": "canny-aps"},
+                         outdir / "edges", progress=progress)
+    return DemoReport(outdir, list(manifest.traverses), scores, time.perf_counter() - started)

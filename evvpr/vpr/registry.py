@@ -1,0 +1,191 @@
+"""The registry of place descriptors: images to global (or re-ranking) descriptors.
+
+Each entry is a frozen :class:`DescriptorSpec`; its :meth:`~DescriptorSpec.build`
+returns an object following the :class:`Descriptor` protocol. Built in:
+
+- ``netvlad``: VGG16 (torchvision architecture, random weights or a local weights
+  file) cut at conv5_3, NetVLAD with K = 64 clusters; 64 x 512 = 32768-d, or
+  PCA-whitened to ``pca_dim`` (4096 in the NetVLAD paper) when built with
+  ``pca_dim=4096`` and fitted on more images than that. Native resolution.
+- ``netvlad-small``: the same NetVLAD on a narrow VGG-style backbone (widths
+  16-32-64-64-64) at 96 x 128 pixels; 64 x 64 = 4096-d. For the demo and tests,
+  which must run in minutes on two CPU cores.
+
+Other modules add entries with ``DESCRIPTORS.register(DescriptorSpec(...))`` (``build``
+may be a ``"module:function"`` string, imported on first use) and other packages
+through the entry-point group ``evvpr.descriptors``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from evvpr.events import SensorSize
+from evvpr.registry import Registry
+
+__all__ = ["METRICS", "STAGES", "Descriptor", "DescriptorSpec", "DESCRIPTORS", "load_descriptor"]
+
+#: How descriptors are compared: cosine similarity of float32 unit vectors, or the
+#: Hamming distance of binary codes packed 8 bits per byte.
+METRICS = ("cosine", "hamming")
+#: Where a descriptor serves: retrieval over the whole database, or re-ranking a
+#: shortlist that a global descriptor retrieved.
+STAGES = ("global", "rerank")
+
+
+@runtime_checkable
+class Descriptor(Protocol):
+    """What :meth:`DescriptorSpec.build` returns.
+
+    Attributes
+    ----------
+    name
+        Registry name (or checkpoint path) it was built as.
+    dimension
+        Output size: floats per image (cosine) or bits per image (hamming).
+    metric
+        One of :data:`METRICS`.
+    stage
+        One of :data:`STAGES`.
+    """
+
+    name: str
+    dimension: int
+    metric: str
+    stage: str
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        """JSON-serialisable settings recorded with results."""
+        ...
+
+    @property
+    def fitted(self) -> bool:
+        """Whether the data-dependent initialisation (clusters, PCA) is done."""
+        ...
+
+    def fit(self, images: np.ndarray, *, rng: np.random.Generator) -> None:
+        """Data-dependent initialisation from example images (a no-op where none is needed)."""
+        ...
+
+    def __call__(self, images: np.ndarray) -> np.ndarray:
+        """Descriptors of (N, H, W) or (N, C, H, W) images (uint8 0..255, or float in [0, 1]):
+        float32 (N, dimension) unit rows (cosine) or uint8 (N, dimension / 8) codes (hamming)."""
+        ...
+
+
+@dataclass(frozen=True)
+class DescriptorSpec:
+    """One place descriptor.
+
+    Parameters
+    ----------
+    name
+        Registry key, the value of ``evvpr evaluate --descriptor``.
+    description
+        One line for ``--help``.
+    dimension
+        Output size with the default options (floats, or bits for hamming).
+    input_size
+        Size images are resized to before the network, or None for their native size.
+    channels
+        Channels the network takes; single-channel images are replicated to fill them.
+    metric
+        One of :data:`METRICS`.
+    stage
+        One of :data:`STAGES`.
+    build
+        ``build(weights=None, **options) -> Descriptor``; ``weights`` is a local file
+        (checkpoint) replacing the default initialisation. A ``"module:function"``
+        string is imported on first use.
+    weights
+        Where the default weights come from (for listings).
+    """
+
+    name: str
+    description: str
+    dimension: int
+    input_size: SensorSize | None
+    channels: int
+    metric: str
+    stage: str
+    build_fn: Callable[..., Descriptor] | str
+    weights: str = ""
+
+    def __post_init__(self) -> None:
+        if self.metric not in METRICS:
+            raise ValueError(f"metric must be one of {METRICS}, found {self.metric!r}")
+        if self.stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, found {self.stage!r}")
+        if int(self.dimension) < 1 or int(self.channels) < 1:
+            raise ValueError(f"dimension and channels must be positive, found {self.dimension}, {self.channels}")
+        if self.metric == "hamming" and self.dimension % 8:
+            raise ValueError(f"a hamming descriptor's bits must be a multiple of 8, found {self.dimension}")
+        if self.input_size is not None and not isinstance(self.input_size, SensorSize):
+            raise TypeError(f"input_size must be a SensorSize or None, found {self.input_size!r}")
+
+    def build(self, weights: str | os.PathLike[str] | None = None, **options: Any) -> Descriptor:
+        """Call the build function (importing it first if it is a string)."""
+        build = self.build_fn
+        if isinstance(build, str):
+            module, _, attr = build.partition(":")
+            build = getattr(importlib.import_module(module), attr)
+        return build(weights=weights, name=self.name, **options)
+
+
+DESCRIPTORS: Registry[DescriptorSpec] = Registry("descriptor", entry_point_group="evvpr.descriptors")
+
+
+def load_descriptor(descriptor: str | os.PathLike[str], *, weights: str | os.PathLike[str] | None = None,
+                    **options: Any) -> Descriptor:
+    """A descriptor by registry name, or a saved NetVLAD checkpoint by path.
+
+    Parameters
+    ----------
+    descriptor
+        A name in :data:`DESCRIPTORS`, or the path of a checkpoint written by
+        :meth:`evvpr.vpr.netvlad.NetVladDescriptor.save` (``NAME``, ``NAME.safetensors``
+        or ``NAME.json``).
+    weights, options
+        Passed to the spec's build function.
+
+    Raises
+    ------
+    RegistryError
+        If ``descriptor`` is neither a known name nor an existing checkpoint; the
+        message lists the names.
+    """
+    if isinstance(descriptor, str) and descriptor in DESCRIPTORS:
+        return DESCRIPTORS.get(descriptor).build(weights, **options)
+    path = Path(descriptor)
+    stem = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
+    if stem.with_suffix(".json").is_file():
+        from evvpr.vpr.netvlad import load_netvlad
+
+        return load_netvlad(stem, **options)
+    return DESCRIPTORS.get(os.fspath(descriptor)).build(weights, **options)  # raises, listing the names
+
+
+def _register_builtins() -> None:
+    DESCRIPTORS.register(DescriptorSpec(
+        "netvlad",
+        "NetVLAD (K = 64) on VGG16 conv5_3, native resolution; pca_dim=4096 adds the paper's PCA-whitening",
+        64 * 512, None, 3, "cosine", "global", "evvpr.vpr.netvlad:build_netvlad",
+        "random (torchvision VGG16 architecture) or a local VGG16 / evvpr checkpoint file",
+    ))
+    DESCRIPTORS.register(DescriptorSpec(
+        "netvlad-small",
+        "NetVLAD (K = 64) on a narrow VGG-style backbone at 96x128: fast on CPU (demo, tests)",
+        64 * 64, SensorSize(96, 128), 3, "cosine", "global", "evvpr.vpr.netvlad:build_netvlad_small",
+        "random, or a local evvpr checkpoint file",
+    ))
+
+
+_register_builtins()
