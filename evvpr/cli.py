@@ -211,6 +211,34 @@ def _cmd_train_edges(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from evvpr.vpr.datasets import SamplingConfig
+    from evvpr.vpr.evaluate import evaluate
+    from evvpr.vpr.train import TrainConfig
+
+    options = {} if args.pca_dim is None else {"pca_dim": args.pca_dim}
+    with _count_progress("evaluating") as progress:
+        report = evaluate(
+            args.database, args.queries, args.out,
+            methods=args.methods.split(","), descriptor=args.descriptor, weights=args.weights,
+            descriptor_options=options, radius_m=args.radius,
+            ns=tuple(int(n) for n in args.recall_at.split(",")),
+            sampling=SamplingConfig(at=args.sample_at, every_m=args.every_m, max_gap_s=args.max_gap_s),
+            train=TrainConfig(epochs=args.epochs) if args.train else None,
+            seed=args.seed, overwrite=args.overwrite, progress=progress,
+        )
+    recall = report.recall_at_1()
+    methods = list(next(iter(recall.values()), {}))
+    print(f"Recall@1 within {args.radius:g} m")
+    print(f"{'query':12s}" + "".join(f"{m:>14s}" for m in methods))
+    for query, row in recall.items():
+        print(f"{query:12s}" + "".join(f"{100 * row[m]:14.1f}" for m in methods))
+    for skip in report.skipped:
+        print(f"skipped {skip['query']}: {skip['reason']}")
+    print(f"wrote {report.out_dir} in {report.seconds:.0f} s")
+    return 0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from sim.scenes import synth
 
@@ -313,6 +341,27 @@ def build_parser() -> argparse.ArgumentParser:
     when.add_argument("--times", metavar="FILE|gps", help="sample times from a text file, or the GPS fixes")
     when.add_argument("--every", metavar="DURATION", help="regular sample times, e.g. 1s or 250ms")
     p.add_argument("--times-unit", choices=["auto", "s", "us"], default="auto", help="unit of the times file")
+    p.add_argument("--overwrite", action="store_true")
+
+    from evvpr.vpr.registry import DESCRIPTORS
+
+    p = add("evaluate", _cmd_evaluate, "place recognition: database against query traverses, Recall@N and PR")
+    p.add_argument("--database", required=True, metavar="DB.h5", help="database traverse (HDF5 with GPS)")
+    p.add_argument("--queries", required=True, nargs="+", metavar="Q.h5", help="query traverses")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder for tables and figures")
+    p.add_argument("--methods", default="raw,canny-aps,evreconnet-c,evreconnet-s",
+                   help="comma-separated: raw (APS intensity), gt-edges, or edge reconstructors")
+    p.add_argument("--descriptor", default="netvlad", choices=DESCRIPTORS.names())
+    p.add_argument("--weights", metavar="FILE", help="local weights for the descriptor")
+    p.add_argument("--pca-dim", type=int, metavar="N", help="PCA-whitening dimension (e.g. 4096)")
+    p.add_argument("--radius", type=float, default=70.0, metavar="M", help="true-match radius (default 70 m)")
+    p.add_argument("--recall-at", default="1,5,10,20", metavar="N,N,...")
+    p.add_argument("--sample-at", choices=["gps", "distance", "frames"], default="gps", help="place samples")
+    p.add_argument("--every-m", type=float, default=10.0, metavar="M", help="with --sample-at distance")
+    p.add_argument("--max-gap-s", type=float, default=2.0, metavar="S", help="longest GPS gap to interpolate")
+    p.add_argument("--train", action="store_true", help="train the descriptor on the database first")
+    p.add_argument("--epochs", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
 
     p = add("train-edges", _cmd_train_edges, "train an edge reconstructor from a TOML config")

@@ -195,6 +195,7 @@ class DemoReport:
     outdir: Path
     traverses: list[dict[str, Any]]
     edge_scores: dict[str, dict[str, float]]
+    recall_at_1: dict[str, dict[str, float]]
     seconds: float
 
     def lines(self) -> list[str]:
@@ -209,6 +210,11 @@ class DemoReport:
             out.append("  " + f"{name:10s}" + "".join(f"{row[m]:14.3f}" for m in models))
         means = {m: np.mean([row[m] for row in self.edge_scores.values()]) for m in models}
         out.append("  " + f"{'mean':10s}" + "".join(f"{means[m]:14.3f}" for m in models))
+        methods = list(next(iter(self.recall_at_1.values()), {}))
+        out.append(f"place recognition (netvlad-small), Recall@1 within 70 m, database {self.traverses[0]['name']}:")
+        out.append("  " + f"{'query':10s}" + "".join(f"{m:>14s}" for m in methods))
+        for query, row in self.recall_at_1.items():
+            out.append("  " + f"{query:10s}" + "".join(f"{100 * row[m]:14.1f}" for m in methods))
         out.append(f"finished in {self.seconds:.0f} s; outputs in {self.outdir}")
         return out
 
@@ -220,7 +226,10 @@ def demo(outdir: str | os.PathLike[str], *, seed: int = 0, size: str = "tiny",
 
     Builds the seeded synthetic world (``outdir/world``, replacing an earlier demo
     run), then reconstructs edges of every traverse at its places with the shipped
-    ``evreconnet-c`` and with ``canny-aps`` and scores them against the ground truth.
+    ``evreconnet-c`` and with ``canny-aps`` and scores them against the ground truth,
+    and evaluates place recognition (``netvlad-small`` on APS frames and on both kinds
+    of edges) of every other traverse against the first, writing tables and figures
+    to ``outdir/evaluation``.
     """
     import time
 
@@ -233,4 +242,14 @@ def demo(outdir: str | os.PathLike[str], *, seed: int = 0, size: str = "tiny",
                      progress=progress)
     scores = edge_scores(outdir / "world", {"evreconnet-c": "evreconnet-c", "canny-aps": "canny-aps"},
                          outdir / "edges", progress=progress)
-    return DemoReport(outdir, list(manifest.traverses), scores, time.perf_counter() - started)
+    from evvpr.vpr.datasets import SamplingConfig
+    from evvpr.vpr.evaluate import evaluate
+
+    files = [manifest.file(t["name"]) for t in manifest.traverses]
+    recall: dict[str, dict[str, float]] = {}
+    if len(files) > 1:
+        report = evaluate(files[0], files[1:], outdir / "evaluation", methods=("raw", "canny-aps", "evreconnet-c"),
+                          descriptor="netvlad-small", sampling=SamplingConfig(at="frames"), seed=seed,
+                          overwrite=True, progress=progress)
+        recall = report.recall_at_1()
+    return DemoReport(outdir, list(manifest.traverses), scores, recall, time.perf_counter() - started)

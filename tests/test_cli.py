@@ -27,13 +27,15 @@ def test_help_lists_every_subcommand():
     assert {"convert", "info", "demo"} <= set(names)
 
 
-def test_demo_writes_and_summarises(tmp_path, capsys):
-    assert main(["demo", str(tmp_path / "demo")]) == 0
+def test_demo_builds_the_world_and_scores_edges(tmp_path, capsys):
+    assert main(["demo", str(tmp_path / "demo"), "--conditions", "sunset1,night"]) == 0
     out = capsys.readouterr().out
-    assert "events: 4,000,000" in out and "size: 260x346" in out
-    with H5Reader(tmp_path / "demo" / "demo.h5") as reader:
-        assert reader.n_events == 4_000_000
-    assert main(["demo", str(tmp_path / "demo")]) == 0  # a second run replaces its own output
+    assert "2 traverses" in out and "evreconnet-c" in out and "canny-aps" in out
+    mean = next(line for line in out.splitlines() if line.strip().startswith("mean"))
+    scores = [float(v) for v in mean.split()[1:]]
+    assert len(scores) == 2 and all(0.0 < s <= 1.0 for s in scores)
+    with H5Reader(tmp_path / "demo" / "world" / "night.h5") as reader:
+        assert reader.n_events > 0 and reader.gps() is not None
 
 
 def test_convert_and_info(tmp_path, capsys):
