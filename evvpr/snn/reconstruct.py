@@ -1,0 +1,132 @@
+"""``evreconnet-s``: the retrained spiking Ev-ReconNet as an edge reconstructor.
+
+:func:`register` adds ``evreconnet-s`` to :data:`evvpr.edges.registry.RECONSTRUCTORS`
+(importing this module calls it; it does nothing if the name is there already).
+The entry takes event tensors ``(N, T, H, W)`` and returns edge probabilities from
+the spiking network (:func:`evvpr.snn.network.predict`), with the initial voltages
+drawn from ``seed``. Its default weights are the checkpoint
+``evvpr/edges/weights/evreconnet_s`` (:func:`evvpr.snn.train.save_network` format),
+written by ``experiments/evreconnet_s/run.py --ship``.
+
+This module imports no JAX until a reconstructor is loaded.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evvpr.edges.registry import RECONSTRUCTORS, ReconstructorSpec
+
+__all__ = ["NAME", "SHIPPED_WEIGHTS", "SNNReconstructor", "load_snn_reconstructor", "register"]
+
+NAME = "evreconnet-s"
+SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "edges" / "weights" / "evreconnet_s"
+"""Default checkpoint of ``evreconnet-s`` (``.safetensors`` + ``.json``)."""
+
+
+class SNNReconstructor:
+    """A converted spiking network behind the :class:`~evvpr.edges.registry.Reconstructor` protocol.
+
+    Parameters
+    ----------
+    net : evvpr.snn.network.Network
+    name
+        Name recorded with outputs.
+    dt_us, bins
+        Event-tensor window half-width (microseconds) and bins the network was trained with.
+    batch_size
+        Tensors simulated together.
+    seed
+        Seed of the initial voltages (the same seed gives the same edges).
+    mode
+        ``"spiking"`` (default) or ``"rate"`` (the rate twin).
+    metadata
+        The checkpoint's JSON document.
+    """
+
+    input_kind = "event_tensor"
+
+    def __init__(self, net, *, name: str = NAME, dt_us: int = 100_000, bins: int | None = None,
+                 batch_size: int = 1, seed: int = 0, mode: str = "spiking",
+                 metadata: dict[str, Any] | None = None) -> None:
+        if mode not in ("spiking", "rate"):
+            raise ValueError(f"mode must be 'spiking' or 'rate', found {mode!r}")
+        self.net = net
+        self.name = name
+        self.dt_us = int(dt_us)
+        self.bins = int(net.config.bins if bins is None else bins)
+        if self.bins != net.config.bins:
+            raise ValueError(f"bins = {self.bins} but the network takes {net.config.bins}")
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.mode = mode
+        self.metadata = dict(metadata or {})
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        return {
+            "dt_us": self.dt_us,
+            "bins": self.bins,
+            "snn": self.net.config.to_dict(),
+            "mode": self.mode,
+            "seed": self.seed,
+            "git": self.metadata.get("git"),
+            "sha256": self.metadata.get("sha256"),
+        }
+
+    def __call__(self, batch: np.ndarray) -> np.ndarray:
+        import jax
+
+        from evvpr.snn.network import predict
+
+        batch = np.asarray(batch, dtype=np.float32)
+        key = jax.random.key(self.seed)
+        out = [predict(self.net, batch[i:i + self.batch_size], key=key, mode=self.mode)
+               for i in range(0, len(batch), self.batch_size)]
+        return np.concatenate(out) if out else np.zeros((0, *batch.shape[2:]), np.float32)
+
+
+def load_snn_reconstructor(weights: str | os.PathLike[str] | None = None, *, name: str = NAME,
+                           **options: Any) -> SNNReconstructor:
+    """The ``evreconnet-s`` reconstructor from ``weights`` (default: the shipped checkpoint).
+
+    Raises
+    ------
+    CheckpointError
+        If the checkpoint is missing, corrupted or not an SNN checkpoint.
+    """
+    from evvpr.edges.checkpoint import CheckpointError, checkpoint_paths
+    from evvpr.snn.train import load_network
+
+    path = SHIPPED_WEIGHTS if weights is None else Path(weights)
+    if weights is None and not checkpoint_paths(path)[0].is_file():
+        raise CheckpointError(
+            "evvpr ships no evreconnet-s weights in this installation; make them with "
+            "`python experiments/evreconnet_s/run.py --ship` and pass the checkpoint path",
+            path=checkpoint_paths(path)[0],
+        )
+    net, document = load_network(path)
+    source = document.get("input", {})
+    return SNNReconstructor(net, name=name, dt_us=source.get("dt_us", 100_000), metadata=document, **options)
+
+
+def register() -> None:
+    """Add ``evreconnet-s`` to the reconstructor registry (once)."""
+    if NAME in RECONSTRUCTORS:
+        return
+    RECONSTRUCTORS.register(
+        ReconstructorSpec(
+            NAME,
+            "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the event tensor (T bins)",
+            "event_tensor",
+            load_snn_reconstructor,
+            "evvpr/edges/weights/evreconnet_s (converted from evreconnet-c, retrained on the synthetic world)",
+        )
+    )
+
+
+register()

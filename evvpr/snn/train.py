@@ -1,0 +1,618 @@
+"""Retraining a converted spiking network on event tensors, and its checkpoints.
+
+The paper's recipe (NengoDL): start from the CNN's weights, minimise the mean
+squared error between the network's edge map and the target over event tensors,
+Adam with learning rate 1e-3, 30 epochs. Here the loss is the MSE between
+``sigmoid(logit)`` of the readout and the binary edge map, the forward pass is the
+whole time loop of :func:`evvpr.snn.network.simulate` (every bin presented, synapses
+included), and two formulations are supported (:attr:`FitConfig.mode`):
+
+``"rate"``
+    The neurons' rate models in the time loop (NengoDL's ``fit``, which trains the
+    rate twin of the spiking network); evaluation runs the spiking network.
+``"surrogate"``
+    Spiking neurons forward, the derivative of their rate model backward
+    (``jax.custom_vjp``, KerasSpiking's ``SpikingActivation``).
+
+Only the weights and biases train; the firing-rate scales stay as converted. Steps
+see random crops (``crop``) of full frames to fit a CPU; each crop is standardised
+with the statistics of its whole frame (:func:`~evvpr.snn.network.input_stats`), so
+training and full-frame inference see the same input values. Validation runs the
+spiking network on whole frames and scores MS-SSIM (SSIM below 161 pixels).
+
+Reproducibility: crops and batch order come from ``numpy.random.default_rng(seed)``,
+initial voltages from ``jax.random.key(seed)`` folded with the step number; the
+same seed gives the same weights on one machine.
+
+Checkpoints (:func:`save_network`, :func:`load_network`) are ``NAME.safetensors``
+(``params.<op>.<weight|bias>``, ``scales.<name>``, and, for resuming, ``optim.<i>``
+leaves of the optimiser state) with ``NAME.json`` beside it (``format``
+``"evvpr-snn-checkpoint"``, the program, the :class:`~evvpr.snn.network.SNNConfig`,
+``sha256`` of the weights, ``git`` and whatever the writer adds), written
+atomically. Loading checks the checksum, that every tensor matches the program, and
+that weights are finite.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "SNN_FORMAT",
+    "SNN_FORMAT_VERSION",
+    "FitConfig",
+    "FitResult",
+    "evaluate",
+    "fit",
+    "load_network",
+    "loss_fn",
+    "program_from_dicts",
+    "read_network_config",
+    "save_network",
+]
+
+SNN_FORMAT = "evvpr-snn-checkpoint"
+SNN_FORMAT_VERSION = 1
+
+
+# =================================================================== checkpoints
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _atomic(dst: Path, write: Callable[[Path], None]) -> None:
+    from evvpr.io.atomic import commit, temporary_sibling
+
+    tmp = temporary_sibling(dst)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # the writer may have recreated the file with private permissions
+        commit(tmp, dst, overwrite=True)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def program_from_dicts(items: list[dict[str, Any]]) -> tuple:
+    """Ops from :meth:`Network.describe` dicts (raises ValueError on an unknown kind or field)."""
+    from evvpr.snn import network as nw
+
+    kinds = {cls.__name__: cls for cls in (nw.Conv, nw.ConvTranspose, nw.Neurons, nw.Pool, nw.Concat, nw.PadTo,
+                                           nw.CropTo)}
+    ops = []
+    for item in items:
+        item = dict(item)
+        kind = item.pop("kind", None)
+        if kind not in kinds:
+            raise ValueError(f"unknown op kind {kind!r}; known: {sorted(kinds)}")
+        cls = kinds[kind]
+        names = {f.name for f in fields(cls)}
+        if set(item) - names:
+            raise ValueError(f"op {kind} has no fields {sorted(set(item) - names)}")
+        ops.append(cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in item.items()}))
+    return tuple(ops)
+
+
+def save_network(path: str | os.PathLike[str], net, *, config: dict[str, Any] | None = None,
+                 training_state: dict[str, np.ndarray] | None = None) -> Path:
+    """Write ``net`` as a checkpoint ``NAME.safetensors`` + ``NAME.json`` (see the module notes).
+
+    Parameters
+    ----------
+    path
+        ``NAME`` or ``NAME.safetensors``; its folder must exist. Existing files are replaced.
+    net : evvpr.snn.network.Network
+    config
+        Further JSON-serialisable keys (``source``, ``training``, ``data`` ...).
+    training_state
+        Extra arrays under keys starting with ``optim.`` (for resuming).
+
+    Returns
+    -------
+    pathlib.Path
+        The safetensors file.
+    """
+    from safetensors.numpy import save_file
+
+    from evvpr.edges.checkpoint import checkpoint_paths, git_state
+    from evvpr.snn.network import check_finite
+
+    check_finite(net)
+    st_path, json_path = checkpoint_paths(path)
+    if not st_path.parent.is_dir():
+        raise FileNotFoundError(f"{st_path.parent}: checkpoint folder does not exist")
+    tensors = {}
+    for name, leaves in net.params.items():
+        for key, value in leaves.items():
+            tensors[f"params.{name}.{key}"] = np.ascontiguousarray(np.asarray(value, np.float32))
+    for name, value in net.scales.items():
+        tensors[f"scales.{name}"] = np.asarray(value, np.float32).reshape(())
+    for key, value in (training_state or {}).items():
+        if not key.startswith("optim."):
+            raise ValueError(f"training-state keys must start with 'optim.', found {key!r}")
+        tensors[key] = np.ascontiguousarray(np.asarray(value))
+    meta = {"format": SNN_FORMAT, "format_version": str(SNN_FORMAT_VERSION)}
+    _atomic(st_path, lambda tmp: save_file(tensors, os.fspath(tmp), metadata=meta))
+    document = dict(config or {})
+    document.update({
+        "format": SNN_FORMAT,
+        "format_version": SNN_FORMAT_VERSION,
+        "program": net.describe(),
+        "output": net.output,
+        "snn": net.config.to_dict(),
+        "has_training_state": bool(training_state),
+        "sha256": _sha256(st_path),
+    })
+    document.setdefault("git", git_state())
+    text = json.dumps(document, indent=2, default=_json_default) + "\n"
+    _atomic(json_path, lambda tmp: tmp.write_text(text))
+    return st_path
+
+
+def _json_default(value):
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def read_network_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The JSON sidecar of an SNN checkpoint, checked for its format."""
+    from evvpr.edges.checkpoint import CheckpointError, checkpoint_paths
+
+    _, json_path = checkpoint_paths(path)
+    if not json_path.is_file():
+        raise CheckpointError(f"the checkpoint's JSON config {json_path.name} is missing", path=json_path)
+    try:
+        document = json.loads(json_path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"not valid JSON ({exc})", path=json_path) from None
+    found = document.get("format") if isinstance(document, dict) else type(document).__name__
+    if found != SNN_FORMAT:
+        hint = " (a CNN checkpoint: convert it with converters.convert_checkpoint)" if found == "evvpr-edge-checkpoint" else ""
+        raise CheckpointError(f"expected format {SNN_FORMAT!r}, found {found!r}{hint}", path=json_path)
+    if document.get("format_version") != SNN_FORMAT_VERSION:
+        raise CheckpointError(f"expected format_version {SNN_FORMAT_VERSION}, found {document.get('format_version')!r}",
+                              path=json_path)
+    return document
+
+
+def load_network(path: str | os.PathLike[str], *, expect=None, training_state: bool = False):
+    """Load a network written by :func:`save_network`.
+
+    Parameters
+    ----------
+    path
+        ``NAME``, ``NAME.safetensors`` or ``NAME.json``.
+    expect : Network, optional
+        The stored program and tensor shapes must equal this network's.
+    training_state
+        Also return the ``optim.*`` arrays: ``(network, document, state)``.
+
+    Returns
+    -------
+    (Network, dict) or (Network, dict, dict)
+        The network and the JSON document.
+
+    Raises
+    ------
+    CheckpointError
+        If a file is missing, corrupted (checksum), not an SNN checkpoint, of another
+        architecture than ``expect``, its tensors do not match its program, or a
+        weight is not finite.
+    """
+    import jax.numpy as jnp
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    from evvpr.edges.checkpoint import CheckpointError, checkpoint_paths
+    from evvpr.snn.network import LINEAR, Network, Neurons, SNNConfig, TensorShapeError, check_finite
+
+    st_path, json_path = checkpoint_paths(path)
+    if not st_path.is_file():
+        raise CheckpointError("checkpoint weights not found", path=st_path)
+    document = read_network_config(json_path)
+    try:
+        program = program_from_dicts(document["program"])
+        config = SNNConfig.from_dict(document["snn"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"invalid program or settings in the config ({exc})", path=json_path) from None
+    digest = _sha256(st_path)
+    if document.get("sha256") != digest:
+        raise CheckpointError(f"weights are corrupted or belong to another config: sha256 {digest[:12]}..., "
+                              f"the config expects {str(document.get('sha256'))[:12]}...", path=st_path)
+    try:
+        tensors = load_file(os.fspath(st_path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"not a readable safetensors file ({exc})", path=st_path) from None
+    linear = [op.name for op in program if isinstance(op, LINEAR)]
+    neurons = [op.name for op in program if isinstance(op, Neurons)]
+    want = {f"params.{n}.{k}" for n in linear for k in ("weight", "bias")} | {f"scales.{n}" for n in ["input", *neurons]}
+    have = {k for k in tensors if not k.startswith("optim.")}
+    if want != have:
+        raise CheckpointError(f"tensors do not match the program: missing {sorted(want - have)[:4]}, "
+                              f"unexpected {sorted(have - want)[:4]}", path=st_path)
+    params = {n: {k: jnp.asarray(tensors[f"params.{n}.{k}"]) for k in ("weight", "bias")} for n in linear}
+    scales = {n: jnp.asarray(tensors[f"scales.{n}"]) for n in ["input", *neurons]}
+    for op in program:
+        if isinstance(op, LINEAR):
+            w, b = params[op.name]["weight"], params[op.name]["bias"]
+            if w.ndim != 4 or b.shape != (w.shape[3],):
+                raise CheckpointError(f"layer {op.name!r}: weight {w.shape} and bias {b.shape} do not fit an HWIO "
+                                      "kernel", path=st_path)
+    net = Network(params, scales, program, config, document.get("output", ""))
+    try:
+        check_finite(net)
+    except TensorShapeError as exc:
+        raise CheckpointError(exc.message, path=st_path) from None
+    if expect is not None:
+        if expect.program != program:
+            raise CheckpointError(
+                f"holds another architecture: {len(program)} ops ({_summary(program)}), expected {len(expect.program)} "
+                f"ops ({_summary(expect.program)})", path=json_path)
+        for n, leaves in expect.params.items():
+            for k, v in leaves.items():
+                if tuple(v.shape) != tuple(params[n][k].shape):
+                    raise CheckpointError(f"tensor {n}.{k} is {tuple(params[n][k].shape)}, the expected architecture "
+                                          f"needs {tuple(v.shape)}", path=st_path)
+    if training_state:
+        state = {k: v for k, v in tensors.items() if k.startswith("optim.")}
+        if not state:
+            raise CheckpointError("holds weights only, no training state to resume from", path=st_path)
+        return net, document, state
+    return net, document
+
+
+def _summary(program) -> str:
+    from evvpr.snn.network import LINEAR
+
+    return ", ".join(op.name for op in program if isinstance(op, LINEAR))[:120]
+
+
+# ======================================================================= training
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of :func:`fit`.
+
+    Parameters
+    ----------
+    epochs
+        Passes (paper: 30).
+    lr
+        Adam learning rate (paper: 1e-3).
+    batch_size
+        Crops per step.
+    crop
+        ``(height, width)`` of training crops, or None for whole frames.
+    steps_per_epoch
+        Steps per epoch; None: ``ceil(pairs / batch_size)``.
+    flip
+        Random horizontal flips.
+    mode
+        ``"surrogate"`` (default) or ``"rate"`` (see the module notes). The default
+        is the one with the higher held-out MS-SSIM in ``experiments/evreconnet_s``
+        (0.592 against 0.590 after 3 epochs: a tie within the noise of 12 frames).
+    steps_per_bin
+        Steps per bin during training (None: the network's). With fewer steps the
+        time step grows so that a bin lasts as long as at inference (``dt *
+        net_steps / steps_per_bin``): the same continuous-time network, discretised
+        more coarsely, about ``net_steps / steps_per_bin`` times cheaper to train.
+    seed
+        Seed of crops, order and voltages.
+    val_every
+        Validate after every this many epochs (and after the last).
+    val_max
+        Validate on at most this many pairs (evenly spread), None for all.
+    val_batch
+        Frames simulated together in validation.
+    remat
+        Recompute time steps in the backward pass (memory bounded by one step, slower).
+    """
+
+    epochs: int = 30
+    lr: float = 1e-3
+    batch_size: int = 4
+    crop: tuple[int, int] | None = (64, 64)
+    steps_per_epoch: int | None = None
+    flip: bool = True
+    mode: str = "surrogate"
+    steps_per_bin: int | None = None
+    seed: int = 0
+    val_every: int = 1
+    val_max: int | None = 8
+    val_batch: int = 2
+    remat: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("rate", "surrogate"):
+            raise ValueError(f"mode must be 'rate' or 'surrogate', found {self.mode!r}")
+        for name in ("epochs", "batch_size", "val_every", "val_batch"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be positive, found {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, found {self.lr}")
+        if self.crop is not None:
+            crop = tuple(int(c) for c in self.crop)
+            if len(crop) != 2 or min(crop) < 1:
+                raise ValueError(f"crop must be (height, width) with positive sides, or None, found {self.crop!r}")
+            object.__setattr__(self, "crop", crop)
+        for name in ("steps_per_epoch", "steps_per_bin", "val_max"):
+            value = getattr(self, name)
+            if value is not None and int(value) < 1:
+                raise ValueError(f"{name} must be positive or None, found {value}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["crop"] = list(self.crop) if self.crop else None
+        d["loss"] = "mean squared error of sigmoid(logit) against the edge map"
+        d["optimizer"] = "Adam (optax)"
+        return d
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` returns.
+
+    Attributes
+    ----------
+    net
+        Network after the last epoch.
+    best
+        Network with the best validation score (``net`` without validation pairs).
+    history
+        Per epoch: ``epoch``, ``train_loss``, ``seconds`` and, when validated,
+        ``val_loss``, ``val_score``, ``val_metric``.
+    best_epoch, best_score
+        Epoch and score of ``best`` (0 and NaN without validation).
+    checkpoints
+        Paths written (``best``, ``last``) when ``out_dir`` was given.
+    """
+
+    net: Any
+    best: Any
+    history: list[dict[str, Any]] = field(default_factory=list)
+    best_epoch: int = 0
+    best_score: float = float("nan")
+    checkpoints: dict[str, Path] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | None = None, remat: bool = False):
+    """MSE of ``sigmoid(logit)`` against ``y`` for prepared inputs ``x`` (T, N, H, W, 1), ``y`` (N, H, W)."""
+    from dataclasses import replace
+
+    import jax
+    import jax.numpy as jnp
+
+    from evvpr.snn.network import simulate
+
+    res = simulate(replace(net, params=params), x, key=key, mode=mode, steps_per_bin=steps_per_bin, remat=remat,
+                   prepared=True)
+    p = jax.nn.sigmoid(res.logits[:, 0])
+    return jnp.mean((p - y) ** 2)
+
+
+def _crops(inputs, targets, stats, index, crop, flip, rng):
+    h, w = inputs.shape[-2:]
+    ch, cw = (h, w) if crop is None else (min(crop[0], h), min(crop[1], w))
+    rows = rng.integers(0, h - ch + 1, len(index))
+    cols = rng.integers(0, w - cw + 1, len(index))
+    flips = rng.random(len(index)) < 0.5 if flip else np.zeros(len(index), bool)
+    x = np.empty((len(index), inputs.shape[1], ch, cw), np.float32)
+    y = np.empty((len(index), ch, cw), np.float32)
+    for k, (i, r, c, f) in enumerate(zip(index.tolist(), rows.tolist(), cols.tolist(), flips.tolist())):
+        xi, yi = inputs[i, :, r:r + ch, c:c + cw], targets[i, r:r + ch, c:c + cw]
+        if f:
+            xi, yi = xi[..., ::-1], yi[..., ::-1]
+        x[k], y[k] = xi, yi
+    return x, y, stats[index]
+
+
+def evaluate(net, inputs: np.ndarray, targets: np.ndarray, *, key=None, mode: str = "spiking",
+             batch: int = 2) -> dict[str, Any]:
+    """Score a network on whole frames: MSE and MS-SSIM (SSIM below 161 px) of its edge probabilities.
+
+    Parameters
+    ----------
+    inputs : (N, T, H, W) event tensors
+    targets : (N, H, W) edge maps in {0, 1}
+    key
+        JAX key of the initial voltages (default ``jax.random.key(0)``).
+
+    Returns
+    -------
+    dict
+        ``loss``, ``score``, ``metric``, ``per_pair`` (scores), ``probabilities`` (N, H, W).
+    """
+    import jax
+    import torch
+
+    from evvpr.metrics.ssim import ms_ssim, ms_ssim_min_size, ssim
+    from evvpr.snn.network import predict
+
+    key = jax.random.key(0) if key is None else key
+    probs = np.concatenate([predict(net, inputs[i:i + batch], key=jax.random.fold_in(key, i), mode=mode)
+                            for i in range(0, len(inputs), batch)])
+    t = np.asarray(targets, np.float64)
+    metric = "ms_ssim" if min(t.shape[-2:]) >= ms_ssim_min_size() else "ssim"
+    score_fn = ms_ssim if metric == "ms_ssim" else ssim
+    per = score_fn(torch.from_numpy(probs.astype(np.float64)), torch.from_numpy(t), data_range=1.0, reduction="none")
+    per = per.reshape(-1).tolist()
+    return {"loss": float(np.mean((probs - t) ** 2)), "score": float(np.mean(per)), "metric": metric, "per_pair": per,
+            "probabilities": probs}
+
+
+def _spread(n: int, limit: int | None) -> np.ndarray:
+    if limit is None or n <= limit:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, limit)).astype(np.int64))
+
+
+def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitConfig(), *,
+        val_inputs: np.ndarray | None = None, val_targets: np.ndarray | None = None,
+        out_dir: str | os.PathLike[str] | None = None, extra: dict[str, Any] | None = None,
+        progress: bool | None = None) -> FitResult:
+    """Retrain ``net`` on event tensors (see the module notes).
+
+    Parameters
+    ----------
+    net : evvpr.snn.network.Network
+        Start point, e.g. :func:`converters.convert` of the CNN.
+    inputs : (N, T, H, W) float32
+        Event tensors (T must be ``net.config.bins``).
+    targets : (N, H, W)
+        Edge maps, nonzero on an edge.
+    config
+        Settings.
+    val_inputs, val_targets
+        Held-out pairs scored by :func:`evaluate` (spiking) every ``val_every`` epochs.
+    out_dir
+        If given, ``best`` and ``last`` checkpoints are written there (``last`` with
+        the optimiser state).
+    extra
+        Further JSON keys for the checkpoints (source CNN, data manifest ...).
+    progress
+        Progress bar: True, False, or None (on a terminal only).
+
+    Returns
+    -------
+    FitResult
+
+    Raises
+    ------
+    TensorShapeError
+        If the tensors have the wrong number of bins, or inputs and targets disagree.
+    """
+    import jax
+    import optax
+    from tqdm.auto import tqdm
+
+    from evvpr.snn.network import TensorShapeError, check_finite, input_stats, prepare_input
+
+    started = time.perf_counter()
+    check_finite(net)
+    inputs = np.asarray(inputs, np.float32)
+    targets = (np.asarray(targets) > 0).astype(np.float32)
+    if inputs.ndim != 4 or inputs.shape[1] != net.config.bins:
+        raise TensorShapeError(f"expected event tensors (N, {net.config.bins}, H, W), found {inputs.shape}")
+    if targets.shape != (inputs.shape[0], *inputs.shape[2:]):
+        raise TensorShapeError(f"targets {targets.shape} do not match inputs {inputs.shape}: expected (N, H, W)")
+    validate = val_inputs is not None and len(val_inputs) > 0
+    if validate:
+        val_inputs = np.asarray(val_inputs, np.float32)
+        pick = _spread(len(val_inputs), config.val_max)
+        val_inputs, val_targets = val_inputs[pick], (np.asarray(val_targets)[pick] > 0).astype(np.float32)
+        prepare_input(net, val_inputs[:1])  # raises on a wrong number of bins
+    stats = np.asarray(input_stats(net, inputs)) if net.config.input_norm == "standardize" else np.zeros((len(inputs), 2))
+    rng = np.random.default_rng(config.seed)
+    key = jax.random.key(config.seed)
+    optimizer = optax.adam(config.lr)
+    params = net.params
+    opt_state = optimizer.init(params)
+    steps = config.steps_per_epoch or math.ceil(len(inputs) / config.batch_size)
+    sim_mode = "rate" if config.mode == "rate" else "surrogate"
+    train_net = net
+    if config.steps_per_bin is not None and config.steps_per_bin != net.config.steps_per_bin:
+        train_net = net.with_config(dt=net.config.dt * net.config.steps_per_bin / config.steps_per_bin,
+                                    steps_per_bin=int(config.steps_per_bin))
+
+    train_step = _train_step_fn()
+
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    history: list[dict[str, Any]] = []
+    best_params, best_score, best_epoch = params, -math.inf, 0
+    checkpoints: dict[str, Path] = {}
+    base = {**(extra or {}), "training": {**config.to_dict()}}
+    bar = tqdm(total=config.epochs * steps, disable=None if progress is None else not progress, unit="step",
+               desc="training snn", leave=False)
+    step_no = 0
+    try:
+        for epoch in range(config.epochs):
+            t0 = time.perf_counter()
+            order = np.concatenate([rng.permutation(len(inputs))
+                                    for _ in range(math.ceil(steps * config.batch_size / len(inputs)))])
+            losses = []
+            for s in range(steps):
+                index = order[s * config.batch_size:(s + 1) * config.batch_size]
+                x, y, st = _crops(inputs, targets, stats, index, config.crop, config.flip, rng)
+                xp = prepare_input(net, x, stats=st if net.config.input_norm == "standardize" else None)
+                params, opt_state, loss = train_step(params, opt_state, train_net, xp, y, jax.random.fold_in(key, step_no),
+                                                     mode=sim_mode, remat=config.remat, lr=float(config.lr))
+                step_no += 1
+                losses.append(float(loss))
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{losses[-1]:.4f}")
+            if not np.isfinite(losses[-1]):
+                raise FloatingPointError(f"training diverged at epoch {epoch + 1}: loss {losses[-1]}")
+            record = {"epoch": epoch + 1, "train_loss": float(np.mean(losses))}
+            current = _with_params(net, params)
+            last_epoch = epoch + 1 == config.epochs
+            if validate and ((epoch + 1) % config.val_every == 0 or last_epoch):
+                scores = evaluate(current, val_inputs, val_targets, batch=config.val_batch)
+                record.update(val_loss=scores["loss"], val_score=scores["score"], val_metric=scores["metric"])
+                if scores["score"] > best_score:
+                    best_params, best_score, best_epoch = params, scores["score"], epoch + 1
+                    if out is not None:
+                        checkpoints["best"] = save_network(out / "best", current, config={
+                            **base, "training": {**base["training"], "epoch": epoch + 1, "history": history + [record]}})
+            record["seconds"] = time.perf_counter() - t0
+            history.append(record)
+            if out is not None:
+                leaves = jax.tree.leaves(opt_state)
+                state = {f"optim.{i}": np.asarray(v) for i, v in enumerate(leaves)}
+                checkpoints["last"] = save_network(out / "last", current, config={
+                    **base, "training": {**base["training"], "epoch": epoch + 1, "history": history,
+                                         "numpy_rng": rng.bit_generator.state}}, training_state=state)
+    finally:
+        bar.close()
+    final = _with_params(net, params)
+    best = _with_params(net, best_params) if validate else final
+    return FitResult(final, best, history, best_epoch, best_score if validate else float("nan"), checkpoints,
+                     time.perf_counter() - started)
+
+
+@functools.cache
+def _train_step_fn():
+    """The jitted training step, shared by every :func:`fit` call (compiled once per network and shape)."""
+    import jax
+    import optax
+
+    @functools.partial(jax.jit, static_argnames=("mode", "remat", "lr"))
+    def train_step(params, opt_state, net, x, y, key, *, mode, remat, lr):
+        loss, grads = jax.value_and_grad(loss_fn)(params, net, x, y, key, mode=mode, remat=remat)
+        updates, opt_state = optax.adam(lr).update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    return train_step
+
+
+def _with_params(net, params):
+    from dataclasses import replace
+
+    return replace(net, params=params)

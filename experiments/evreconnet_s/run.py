@@ -1,0 +1,287 @@
+"""Ev-ReconNet-S: convert evreconnet-c, retrain it as a spiking network, score it, cost it.
+
+Straight line, with ``config.toml`` beside this file:
+
+1. the synthetic tiny worlds (reused from ``experiments/train_evreconnet_c`` when
+   they are on disk, otherwise built with :func:`sim.scenes.synth`);
+2. the CNN: the ``evreconnet-c`` checkpoint (or, if there is none, a small CNN
+   trained here briefly, which the results then say);
+3. conversion (:func:`converters.convert`) and the rate-network parity against torch;
+4. retraining on event tensors of the training world in each mode of
+   ``[train] modes`` (:func:`evvpr.snn.train.fit`), starting from the CNN's weights;
+5. MS-SSIM on the held-out world (``test_places`` places of each of its traverses):
+   evreconnet-c on the event image, the converted-but-not-retrained SNN, and every
+   retrained SNN, all spiking on the event tensor (Tables IV and V);
+6. the error of the spiking readout against its rate twin as steps per bin grow
+   (``curve.csv``);
+7. energy per inference (Table VI): evreconnet-c on cpu and gpu, evreconnet-s on
+   loihi and spinnaker2, in both modes of :func:`evvpr.energy.estimate`, from the
+   spikes simulated on held-out frames.
+
+Writes ``results.json`` and ``curve.csv`` beside this file; ``--ship`` also writes
+the best retrained SNN to ``evvpr/edges/weights/evreconnet_s`` (the default weights
+of the ``evreconnet-s`` reconstructor).
+
+Usage (from the repository root)::
+
+    uv run python experiments/evreconnet_s/run.py [--ship]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import time
+import tomllib
+from dataclasses import replace
+from importlib.metadata import version
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+
+
+def world(seed: int, roots: list[Path]) -> Path:
+    for root in roots:
+        folder = root / f"seed{seed}"
+        if (folder / "manifest.json").is_file():
+            return folder
+    from sim.scenes.world import synth
+
+    folder = roots[-1] / f"seed{seed}"
+    start = time.perf_counter()
+    synth(folder, size="tiny", seed=seed, overwrite=True)
+    print(f"built world seed {seed} in {time.perf_counter() - start:.0f} s", flush=True)
+    return folder
+
+
+def recordings(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.glob("*.h5") if not p.name.endswith("_edges.h5"))
+
+
+def load_cnn(path: Path, train_files: list[Path], work: Path):
+    """The CNN checkpoint, or a small CNN trained here when there is none."""
+    from evvpr.edges.checkpoint import checkpoint_paths, load_checkpoint
+
+    if checkpoint_paths(path)[0].is_file():
+        ckpt = load_checkpoint(path)
+        training = ckpt.config.get("training", {})
+        return ckpt.model, {"source": os.path.relpath(path, ROOT), "trained_here": False,
+                            "sha256": ckpt.config.get("sha256"), "epochs": training.get("epochs"),
+                            "best_epoch": training.get("best_epoch")}
+    from evvpr.edges.data import PairsConfig
+    from evvpr.edges.train import TrainConfig, train_edges
+    from evvpr.edges.unet import UNetConfig
+
+    print("no evreconnet-c checkpoint: training a small CNN here", flush=True)
+    cfg = TrainConfig(train_files=tuple(map(str, train_files)), out_dir=str(work / "cnn"),
+                      model=UNetConfig(), pairs=PairsConfig(target="edges"), epochs=8, steps_per_epoch=20,
+                      threads=None)
+    result = train_edges(cfg, progress=False)
+    return result.model, {"source": "trained here (no shipped checkpoint)", "trained_here": True,
+                          "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch}
+
+
+def per_condition(scores, file_index, files) -> dict[str, float]:
+    out: dict[str, list[float]] = {}
+    for s, i in zip(scores, file_index.tolist()):
+        out.setdefault(Path(files[i]).stem, []).append(float(s))
+    return {k: float(np.mean(v)) for k, v in out.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=HERE / "config.toml")
+    parser.add_argument("--ship", action="store_true", help="write the best SNN to evvpr/edges/weights/evreconnet_s")
+    parser.add_argument("--epochs", type=int, default=None, help="override [train] epochs")
+    parser.add_argument("--tag", default="", help="suffix of results.json / curve.csv (e.g. _epochs10)")
+    args = parser.parse_args()
+    started = time.perf_counter()
+    cfg = tomllib.loads(args.config.read_text())
+    if args.epochs is not None:
+        cfg["train"]["epochs"] = args.epochs
+    base = args.config.resolve().parent
+
+    import jax
+    import torch
+
+    from converters import ConvertConfig, convert
+    from evvpr import energy
+    from evvpr.edges.data import PairsConfig, build_pairs
+    from evvpr.edges.train import evaluate_pairs
+    from evvpr.snn.network import firing_rates, layer_counts, rate_forward, simulate
+    from evvpr.snn.run import Readout
+    from evvpr.snn.train import FitConfig, evaluate, fit, save_network
+
+    roots = [(base / p).resolve() for p in cfg["worlds"]]
+    work = (base / cfg["work"]).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    d, c, t = cfg["data"], cfg["convert"], cfg["train"]
+    train_files = [f for s in d["train_seeds"] for f in recordings(world(s, roots))]
+    test_files = recordings(world(d["test_seed"], roots))
+    timings = {"worlds_s": time.perf_counter() - started}
+
+    # ------------------------------------------------------------ data and CNN
+    t0 = time.perf_counter()
+    tensor_cfg = PairsConfig(target="edges", input_kind="event_tensor", dt_us=d["dt_us"], bins=d["bins"])
+    train = build_pairs(train_files, tensor_cfg)
+    test_all = build_pairs(test_files, tensor_cfg)
+    pick = np.concatenate([np.flatnonzero(test_all.file_index == i)[
+        np.unique(np.round(np.linspace(0, np.sum(test_all.file_index == i) - 1, d["test_places"])).astype(int))]
+        for i in range(len(test_files))])
+    test = test_all.subset(pick)
+    test_img = build_pairs(test_files, replace(tensor_cfg, input_kind="event_image")).subset(pick)
+    assert np.array_equal(test.t_us, test_img.t_us)
+    cnn, cnn_info = load_cnn((base / cfg["cnn"]).resolve(), train_files, work)
+    cnn.eval()
+    timings["data_s"] = time.perf_counter() - t0
+    print(f"{len(train)} training pairs, {len(test)} held-out pairs", flush=True)
+
+    # ------------------------------------------------------------- conversion
+    convert_cfg = ConvertConfig(neuron=c["neuron"], synapse_tau=c["synapse_tau"], max_rate=c["max_rate"],
+                                steps_per_bin=c["steps_per_bin"], bins=d["bins"], pool=c["pool"],
+                                readout=Readout(0.010, "mean"))
+    net0 = convert(cnn, convert_cfg)
+    with torch.no_grad():
+        ref = cnn(torch.from_numpy(test_img.inputs[:1])).numpy()
+    parity = float(np.abs(np.asarray(rate_forward(net0, test_img.inputs[:1])) - ref).max())
+    print(f"rate network vs torch CNN at 346x260: max |diff| = {parity:.2e}", flush=True)
+
+    # ----------------------------------------------------------------- scores
+    t0 = time.perf_counter()
+    c_scores = evaluate_pairs(cnn, test_img, batch_size=2)
+    results_ms = {"evreconnet-c (event image)": c_scores}
+    s0 = evaluate(net0, test.inputs, test.targets)
+    results_ms["evreconnet-s converted, not retrained"] = s0
+    timings["score_c_and_s0_s"] = time.perf_counter() - t0
+    print(f"MS-SSIM C {c_scores['score']:.4f}  S converted {s0['score']:.4f}", flush=True)
+
+    trained = {}
+    for mode in t["modes"]:
+        t0 = time.perf_counter()
+        fit_cfg = FitConfig(epochs=t["epochs"], lr=t["lr"], batch_size=t["batch_size"], crop=tuple(t["crop"]),
+                            mode=mode, steps_per_bin=t["steps_per_bin"], seed=t["seed"], val_max=None)
+        res = fit(net0, train.inputs, train.targets, fit_cfg, progress=False)
+        train_s = time.perf_counter() - t0
+        scores = evaluate(res.net, test.inputs, test.targets)
+        trained[mode] = {"net": res.net, "history": res.history, "train_s": train_s,
+                         "score_s": time.perf_counter() - t0 - train_s, "config": fit_cfg.to_dict()}
+        results_ms[f"evreconnet-s retrained ({mode})"] = scores
+        print(f"retrained ({mode}): MS-SSIM {scores['score']:.4f}, {train_s:.0f} s training", flush=True)
+    best_mode = max(trained, key=lambda m: results_ms[f"evreconnet-s retrained ({m})"]["score"])
+    best = trained[best_mode]["net"]
+
+    table_iv = {name: per_condition(r["per_pair"], test.file_index, test.files) for name, r in results_ms.items()}
+    table_v = {name: {"ms_ssim": r["score"], "mse": r["loss"] if "probabilities" in r else None,
+                      "metric": r["metric"]} for name, r in results_ms.items()}
+
+    # ------------------------------------------------------------------ curve
+    t0 = time.perf_counter()
+    ch, cw = cfg["curve"]["crop"]
+    h, w = test.inputs.shape[-2:]
+    r0, c0 = (h - ch) // 2, (w - cw) // 2
+    frame = test.inputs[:1, :, r0:r0 + ch, c0:c0 + cw]
+    from evvpr.snn.network import input_stats, prepare_input
+
+    stats = input_stats(best, test.inputs[:1])  # standardised as the whole frame
+    xp = prepare_input(best, frame, stats=stats)
+    curve = []
+    from converters.normalize import scale_firing_rates
+
+    for k in cfg["curve"]["steps_per_bin"]:
+        for max_rate in cfg["curve"]["max_rates"]:
+            scaled = scale_firing_rates(best, float(max_rate))  # scales are leaves: no recompilation
+            spk = simulate(scaled, xp, key=jax.random.key(0), steps_per_bin=k, prepared=True).logits
+            rate = simulate(scaled, xp, mode="rate", steps_per_bin=k, prepared=True).logits
+            rms = float(np.sqrt(np.mean((np.asarray(spk) - np.asarray(rate)) ** 2)))
+            scale = float(np.sqrt(np.mean(np.asarray(rate) ** 2)))
+            pdiff = float(np.mean(np.abs(np.asarray(jax.nn.sigmoid(spk)) - np.asarray(jax.nn.sigmoid(rate)))))
+            curve.append({"steps_per_bin": k, "steps": k * d["bins"], "max_rate_hz": float(max_rate),
+                          "rms_logit_error": rms, "relative_rms_error": rms / scale,
+                          "mean_abs_probability_error": pdiff})
+            print(f"curve k={k} max_rate={max_rate}: rms {rms:.4f} (relative {rms / scale:.3f})", flush=True)
+    with open(HERE / f"curve{args.tag}.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(curve[0]))
+        writer.writeheader()
+        writer.writerows(curve)
+    timings["curve_s"] = time.perf_counter() - t0
+
+    # ----------------------------------------------------------------- energy
+    t0 = time.perf_counter()
+    nf = int(cfg["energy"]["frames"])
+    sim = simulate(best, test.inputs[:nf], key=jax.random.key(0), count=True)
+    rows_s = layer_counts(best, (h, w), counts=sim.counts, steps=sim.steps)
+    rows_c = energy.count_torch(cnn, torch.from_numpy(test_img.inputs[:1]))
+    rates = firing_rates(best, sim.counts, sim.steps)
+    mean_rate = float(np.mean(list(rates.values())))
+    table_vi = []
+    for model_name, rows, devices, steps in (("evreconnet-c", rows_c, ("cpu", "gpu"), 1),
+                                             ("evreconnet-s", rows_s, ("loihi", "spinnaker2"), sim.steps)):
+        for device in devices:
+            for mode in ("keras-spiking", "measured"):
+                est = energy.estimate(rows, device, timesteps=steps, dt=best.config.dt, mode=mode)
+                table_vi.append({"model": model_name, "device": device, "mode": mode, "timesteps": steps,
+                                 "mean_firing_rate_hz": None if model_name == "evreconnet-c" else mean_rate,
+                                 "joules_per_inference": est.total_j, "synops": est.synops,
+                                 "neuron_updates": est.neuron_updates})
+    layers_vi = {"evreconnet-s": [
+        {"layer": r.name, "kind": r.kind, "connections": r.connections, "neurons": r.neurons,
+         "synaptic_events": r.synaptic_events, "input_rate_hz": r.input_rate_hz} for r in rows_s]}
+    timings["energy_s"] = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------- save
+    checkpoint_doc = {
+        "name": "evreconnet-s",
+        "input": {"kind": "event_tensor", "dt_us": d["dt_us"], "bins": d["bins"]},
+        "source": cnn_info,
+        "conversion": convert_cfg.to_dict(),
+        "training": {**trained[best_mode]["config"], "history": trained[best_mode]["history"],
+                     "train_files": [os.path.relpath(p, ROOT) for p in train_files]},
+        "held_out_ms_ssim": results_ms[f"evreconnet-s retrained ({best_mode})"]["score"],
+        "command": "uv run python experiments/evreconnet_s/run.py --ship",
+    }
+    save_network(work / f"evreconnet_s{args.tag}", best, config=checkpoint_doc)
+    if args.ship:
+        save_network(ROOT / "evvpr" / "edges" / "weights" / "evreconnet_s", best, config=checkpoint_doc)
+    c_ms = results_ms["evreconnet-c (event image)"]["score"]
+    s_ms = results_ms[f"evreconnet-s retrained ({best_mode})"]["score"]
+    results = {
+        "command": "uv run python experiments/evreconnet_s/run.py" + (" --ship" if args.ship else "")
+                   + (f" --epochs {args.epochs}" if args.epochs is not None else ""),
+        "cnn": cnn_info,
+        "data": {"train_files": [os.path.relpath(p, ROOT) for p in train_files], "n_train": len(train),
+                 "test_files": [os.path.relpath(p, ROOT) for p in test_files], "n_test": len(test),
+                 "test_t_us": test.t_us.tolist(), "dt_us": d["dt_us"], "bins": d["bins"]},
+        "conversion": convert_cfg.to_dict(),
+        "parity_rate_vs_torch_max_abs": parity,
+        "table_iv_ms_ssim_per_condition": table_iv,
+        "table_v_ms_ssim_mean": table_v,
+        "training": {m: {"history": v["history"], "train_s": v["train_s"], "config": v["config"]}
+                     for m, v in trained.items()},
+        "best_mode": best_mode,
+        "targets": {
+            "retraining_beats_converted": s_ms > s0["score"],
+            "evreconnet_s_at_least_evreconnet_c": s_ms >= c_ms,
+        },
+        "curve": curve,
+        "table_vi_energy": table_vi,
+        "table_vi_snn_layers": layers_vi["evreconnet-s"],
+        "firing_rates_hz": rates,
+        "mean_firing_rate_hz": mean_rate,
+        "energy_frames": nf,
+        "timings_s": {**timings, "total_s": time.perf_counter() - started},
+        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+                    "jax": version("jax"), "torch": version("torch"), "load_average": os.getloadavg()},
+    }
+    (HERE / f"results{args.tag}.json").write_text(json.dumps(results, indent=2) + "\n")
+    print(json.dumps({"table_v": table_v, "targets": results["targets"], "best_mode": best_mode,
+                      "table_vi": table_vi, "total_s": results["timings_s"]["total_s"]}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

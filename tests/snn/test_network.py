@@ -1,0 +1,128 @@
+"""The converted network in time: spikes against nengo, spiking -> rate with more steps, counts, bad input."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import nengo
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from converters import ConvertConfig, convert
+from evvpr import energy
+from evvpr.edges.unet import UNetConfig, build_unet
+from evvpr.snn.network import (
+    TensorShapeError,
+    _spiking_rate_grad,
+    init_state,
+    layer_counts,
+    prepare_input,
+    rate_forward,
+    simulate,
+)
+from evvpr.snn.neurons import RectifiedLinear, RectifiedLinearParams, SpikingRectifiedLinear
+from evvpr.snn.run import Readout
+
+
+def _tensor(shape, seed=0):
+    rng = np.random.default_rng(seed)
+    return (rng.poisson(1.0, shape) * 40.0).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def small_net():
+    return convert(build_unet(UNetConfig(widths=(4, 8)), seed=1).eval(),
+                   ConvertConfig(bins=3, steps_per_bin=4, readout=Readout(0.01, "mean")))
+
+
+def test_spikes_match_nengo():
+    # one 1x1 identity convolution and ReLU: the neurons see J = s * x exactly
+    layer = nn.Conv2d(1, 1, 1)
+    with torch.no_grad():
+        layer.weight.fill_(1.0)
+        layer.bias.zero_()
+    cfg = ConvertConfig(bins=4, steps_per_bin=50, input_norm="scale", input_scale=0.01, max_rate=100.0)
+    net = convert(nn.Sequential(layer, nn.ReLU()), cfg)
+    tensor = np.random.default_rng(0).uniform(0, 200, (1, 4, 3, 5)).astype(np.float32)
+    key = jax.random.key(7)
+    res = simulate(net, tensor, key=key, count=True)
+    v0 = np.asarray(init_state(net, (1, 3, 5), key=key)["1"][0].voltage, np.float64).ravel()
+    currents = np.repeat(tensor.reshape(4, -1).astype(np.float64) * 0.01 * 100.0, 50, axis=0)
+    neuron, out, voltage, spikes = nengo.SpikingRectifiedLinear(), np.zeros(15), v0.copy(), 0
+    for j in currents:
+        neuron.step(0.001, j, out, voltage)
+        spikes = spikes + out * 0.001
+    np.testing.assert_array_equal(np.asarray(res.counts["spikes/1"]).ravel(), spikes)
+    rates = energy.rate_hz(spikes, 200)
+    assert 0 < rates < 200
+
+
+def test_rate_loop_without_synapses_is_the_cnn(small_net):
+    net = small_net.with_config(synapse_tau=0.0, readout=Readout(0.0, "last"))
+    tensor = _tensor((2, 3, 12, 10))
+    res = simulate(net, tensor, mode="rate")
+    bins = np.asarray(prepare_input(net, tensor))  # (T, N, H, W, 1)
+    for i in range(3):
+        expected = np.asarray(rate_forward(net, np.transpose(bins[i], (0, 3, 1, 2))))
+        np.testing.assert_allclose(np.asarray(res.outputs[i]), expected, atol=1e-5)
+
+
+def test_standardised_input_averages_to_the_count_image(small_net):
+    tensor = _tensor((1, 3, 6, 7), seed=2)
+    x = np.asarray(prepare_input(small_net, tensor))[..., 0]
+    total = tensor.sum(axis=1)
+    np.testing.assert_allclose(x.mean(axis=0), (total - total.mean()) / total.std(), atol=1e-5)
+
+
+def test_spiking_output_approaches_rate_output():
+    # from 8 steps per bin on, the outputs have left their start-up transient (experiments/evreconnet_s
+    # writes the whole curve): the spiking readout's error against the rate twin falls with more steps
+    net = convert(build_unet(UNetConfig(widths=(4,)), seed=1).eval(), ConvertConfig(bins=2))
+    tensor = _tensor((1, 2, 12, 12), seed=3)
+    errors = []
+    for k in (8, 128):
+        spk = simulate(net, tensor, key=jax.random.key(0), steps_per_bin=k).logits
+        rate = simulate(net, tensor, mode="rate", steps_per_bin=k).logits
+        errors.append(float(jnp.sqrt(jnp.mean((spk - rate) ** 2))))
+    assert errors[1] < 0.6 * errors[0], errors
+
+
+def test_measured_synaptic_events_against_torch_scatter():
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv2d(1, 3, 3, padding=1), nn.ReLU(), nn.ConvTranspose2d(3, 2, 2, stride=2), nn.ReLU(),
+                          nn.Conv2d(2, 4, 3, padding=1, stride=2))
+    net = convert(model.eval(), ConvertConfig(bins=2, steps_per_bin=20))
+    res = simulate(net, _tensor((1, 2, 9, 8)), key=jax.random.key(1), count=True)
+    rows = {r.name: r for r in layer_counts(net, (9, 8), counts=res.counts, steps=res.steps)}
+    # every spike reaches each output its kernel covers: scatter the counts with all-ones kernels in torch
+    for src, name, conv in (("spikes/1", "2", lambda c: torch.conv_transpose2d(c, torch.ones(3, 2, 2, 2, dtype=torch.float64), stride=2)),
+                            ("spikes/3", "4", lambda c: torch.conv2d(c, torch.ones(4, 2, 3, 3, dtype=torch.float64), padding=1, stride=2))):
+        spikes = torch.from_numpy(np.transpose(np.asarray(res.counts[src], np.float64), (0, 3, 1, 2)))
+        assert float(spikes.sum()) > 0
+        assert rows[name].synaptic_events == pytest.approx(float(conv(spikes).sum()), rel=1e-9)
+        np.testing.assert_array_equal(np.asarray(res.counts[name]), np.asarray(res.counts[src]))
+    assert rows["1"].neurons == 3 * 9 * 8 and rows["3"].neurons == 2 * 18 * 16
+    est = energy.estimate(list(rows.values()), "loihi", timesteps=res.steps, mode="measured")
+    assert est.total_j > 0
+
+
+def test_surrogate_gradient_is_the_rate_derivative():
+    step = _spiking_rate_grad(SpikingRectifiedLinear, RectifiedLinear, 0.001)
+    x = jnp.array([-1.0, 0.3, 2.0])
+    state = SpikingRectifiedLinear.init_state((3,))
+    params = RectifiedLinearParams(amplitude=1 / 50.0, gain=50.0)
+    grad = jax.grad(lambda v: step(v, state, params)[0].sum())(x)
+    np.testing.assert_allclose(grad, [0.0, 1.0, 1.0])  # d/dx (1/s) relu(s x)
+
+
+def test_bad_input(small_net):
+    with pytest.raises(TensorShapeError, match="T = 3 bins, found 10"):
+        simulate(small_net, _tensor((1, 10, 8, 8)))
+    with pytest.raises(TensorShapeError, match=r"\(N, T, H, W\)"):
+        simulate(small_net, np.zeros((1, 1, 3, 8, 8), np.float32))
+    with pytest.raises(TensorShapeError, match="1 input channel"):
+        rate_forward(small_net, np.zeros((1, 2, 8, 8), np.float32))
+    with pytest.raises(ValueError, match="mode"):
+        simulate(small_net, _tensor((1, 3, 8, 8)), mode="exact")

@@ -1,0 +1,123 @@
+"""SNN retraining and checkpoints: loss falls, seeds reproduce, bad checkpoints and tensors raise."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import load_file, save_file
+from torch import nn
+
+from converters import ConvertConfig, convert
+from evvpr.edges.checkpoint import CheckpointError, save_checkpoint
+from evvpr.edges.registry import RECONSTRUCTORS
+from evvpr.edges.unet import UNetConfig, build_unet
+from evvpr.snn.network import TensorShapeError, rate_forward
+from evvpr.snn.train import FitConfig, _sha256, fit, load_network, save_network
+
+
+def _data(n=4, bins=2, hw=(16, 16), seed=0):
+    rng = np.random.default_rng(seed)
+    x = (rng.poisson(0.5, (n, bins, *hw)) * 50.0).astype(np.float32)
+    y = x.sum(axis=1) > 60  # a learnable target: pixels with many events
+    return x, y
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)  # a small stand-in for the U-Net (converted the same way; it compiles faster)
+    model = nn.Sequential(nn.Conv2d(1, 4, 3, padding=1), nn.ReLU(), nn.Conv2d(4, 4, 3, padding=1), nn.ReLU(),
+                          nn.Conv2d(4, 1, 1))
+    return convert(model.eval(), ConvertConfig(bins=2, steps_per_bin=2))
+
+
+FIT = FitConfig(epochs=3, steps_per_epoch=2, batch_size=2, crop=(12, 12), seed=3, lr=1e-2, mode="rate")
+
+
+def test_fit_lowers_the_loss_and_is_seeded(net, tmp_path):
+    x, y = _data()
+    a = fit(net, x, y, FIT, out_dir=tmp_path, extra={"note": "test"})
+    b = fit(net, x, y, FIT)
+    losses = [h["train_loss"] for h in a.history]
+    assert losses[-1] < losses[0]
+    for name in a.net.params:
+        np.testing.assert_array_equal(np.asarray(a.net.params[name]["weight"]), np.asarray(b.net.params[name]["weight"]))
+    assert not np.array_equal(np.asarray(a.net.params["4"]["bias"]), np.asarray(net.params["4"]["bias"]))
+    assert a.net.scales == net.scales  # only weights and biases train
+    loaded, document, state = load_network(a.checkpoints["last"], training_state=True)
+    assert document["note"] == "test" and document["training"]["epoch"] == 3 and state
+    img = np.random.default_rng(1).standard_normal((1, 1, 8, 8)).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(rate_forward(loaded, img)), np.asarray(rate_forward(a.net, img)))
+
+
+def test_surrogate_mode_trains(net):
+    x, y = _data(seed=1)
+    res = fit(net, x, y, FitConfig(epochs=2, steps_per_epoch=2, batch_size=2, crop=(12, 12), mode="surrogate",
+                                   lr=1e-2), val_inputs=x[:2], val_targets=y[:2])
+    assert np.isfinite([h["train_loss"] for h in res.history]).all()
+    assert res.history[-1]["val_metric"] == "ssim" and 0 <= res.best_score <= 1
+
+
+def test_wrong_bins_raise(net):
+    x, y = _data(bins=3)
+    with pytest.raises(TensorShapeError, match=r"\(N, 2, H, W\)"):
+        fit(net, x, y, FIT)
+
+
+def test_bad_checkpoints(net, tmp_path):
+    path = save_network(tmp_path / "snn", net)
+    loaded, _ = load_network(path, expect=net)
+    assert loaded.program == net.program and loaded.config == net.config
+    # another architecture
+    other = convert(build_unet(UNetConfig(widths=(4,)), seed=0), ConvertConfig(bins=2))
+    with pytest.raises(CheckpointError, match="another architecture"):
+        load_network(path, expect=other)
+    # a CNN checkpoint is not an SNN checkpoint
+    cnn = save_checkpoint(tmp_path / "cnn", build_unet(UNetConfig(widths=(4,)), seed=0))
+    with pytest.raises(CheckpointError, match="evvpr-edge-checkpoint.*convert it"):
+        load_network(cnn)
+    # corrupted weights
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(path.read_bytes()[:-3] + b"xyz")
+    (tmp_path / "bad.json").write_text((tmp_path / "snn.json").read_text())
+    with pytest.raises(CheckpointError, match="corrupted"):
+        load_network(bad)
+    # non-finite weights with a matching checksum
+    tensors = load_file(str(path))
+    tensors["params.2.weight"][0, 0, 0, 0] = np.nan
+    save_file(tensors, str(tmp_path / "nan.safetensors"), metadata={"format": "evvpr-snn-checkpoint"})
+    doc = json.loads((tmp_path / "snn.json").read_text())
+    doc["sha256"] = _sha256(tmp_path / "nan.safetensors")
+    (tmp_path / "nan.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match=r"'2': weight has 1 non-finite"):
+        load_network(tmp_path / "nan")
+    with pytest.raises(TensorShapeError, match="non-finite"):
+        save_network(tmp_path / "nan2", _with_nan(net))
+
+
+def _with_nan(net):
+    from dataclasses import replace
+
+    params = {k: dict(v) for k, v in net.params.items()}
+    params["4"]["bias"] = params["4"]["bias"] * np.nan
+    return replace(net, params=params)
+
+
+def test_reconstructor_is_registered(net, tmp_path):
+    import evvpr.snn.reconstruct as rec
+
+    assert "evreconnet-s" in RECONSTRUCTORS
+    save_network(tmp_path / "s", net, config={"input": {"kind": "event_tensor", "dt_us": 50_000, "bins": 2}})
+    model = RECONSTRUCTORS.get("evreconnet-s").build(weights=tmp_path / "s", batch_size=3)
+    assert isinstance(model, rec.SNNReconstructor) and model.input_kind == "event_tensor"
+    x, _ = _data(n=3, hw=(10, 9))
+    out = model(x)
+    assert out.shape == (3, 10, 9) and out.dtype == np.float32 and ((out >= 0) & (out <= 1)).all()
+    np.testing.assert_array_equal(out, model(x))  # seeded voltages: the same edges twice
+    assert model.settings["dt_us"] == 50_000 and model.settings["bins"] == 2
+    with pytest.raises(TensorShapeError, match="T = 2 bins"):
+        model(np.zeros((1, 5, 10, 9), np.float32))
+    _ = jax  # JAX is used through the reconstructor
