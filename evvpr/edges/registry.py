@@ -240,8 +240,23 @@ def load_reconstructor(model: str | os.PathLike[str], **options: Any) -> Reconst
         return RECONSTRUCTORS.get(model).build(**options)
     st_path, json_path = checkpoint_paths(model)
     if st_path.is_file() or json_path.is_file():
+        if _checkpoint_format(json_path) == "evvpr-snn-checkpoint":
+            from evvpr.snn.reconstruct import load_snn_reconstructor
+
+            return load_snn_reconstructor(model, name=os.fspath(model), **options)
         return _load_unet(model, name=os.fspath(model), **options)
     return RECONSTRUCTORS.get(os.fspath(model)).build(**options)  # raises, listing the names
+
+
+def _checkpoint_format(json_path) -> str | None:
+    """The ``format`` field of a checkpoint's JSON, if it is readable."""
+    import json
+
+    try:
+        document = json.loads(json_path.read_text())
+    except (OSError, ValueError):
+        return None
+    return document.get("format") if isinstance(document, dict) else None
 
 
 def _register_builtins() -> None:

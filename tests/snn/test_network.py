@@ -126,3 +126,14 @@ def test_bad_input(small_net):
         rate_forward(small_net, np.zeros((1, 2, 8, 8), np.float32))
     with pytest.raises(ValueError, match="mode"):
         simulate(small_net, _tensor((1, 3, 8, 8)), mode="exact")
+
+
+def test_load_reconstructor_routes_snn_checkpoints_by_path():
+    from evvpr.edges.registry import SHIPPED_WEIGHTS, load_reconstructor
+    from evvpr.snn.reconstruct import SNNReconstructor
+    from evvpr.snn.train import SNN_FORMAT
+
+    path = SHIPPED_WEIGHTS.with_name("evreconnet_s")
+    assert SNN_FORMAT == "evvpr-snn-checkpoint"  # the name evvpr.edges.registry routes on
+    assert isinstance(load_reconstructor(path), SNNReconstructor)
+    assert not isinstance(load_reconstructor(SHIPPED_WEIGHTS), SNNReconstructor)
