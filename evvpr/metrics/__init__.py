@@ -15,6 +15,10 @@ _LAZY = {
     "ms_ssim_min_size": "evvpr.metrics.ssim",
     "WANG_2003_WEIGHTS": "evvpr.metrics.ssim",
     "ImageShapeError": "evvpr.metrics.ssim",
+    **{name: "evvpr.metrics.retrieval" for name in (
+        "RecallAtN", "PRCurve", "ground_truth", "recall_at_n", "best_match_correct",
+        "pr_curve_threshold", "pr_curve_single_best",
+    )},
 }
 
 
