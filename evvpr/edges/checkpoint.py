@@ -23,13 +23,13 @@ import hashlib
 import json
 import os
 import subprocess
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from evvpr.io.atomic import atomic_output
 from evvpr.edges.unet import EdgeUNet, UNetConfig
 from evvpr.errors import EvvprError
 
@@ -39,6 +39,7 @@ __all__ = [
     "CheckpointError",
     "Checkpoint",
     "checkpoint_paths",
+    "file_sha256",
     "save_checkpoint",
     "load_checkpoint",
     "read_checkpoint_config",
@@ -62,27 +63,13 @@ def checkpoint_paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
     return path.with_name(path.name + ".safetensors"), path.with_name(path.name + ".json")
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file, read in 1 MiB blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
-
-
-def _atomic_write(dst: Path, write) -> None:
-    fd, name = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".part", dir=dst.parent)
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, dst)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def git_state(where: str | os.PathLike[str] | None = None) -> dict[str, Any]:
@@ -168,7 +155,8 @@ def save_checkpoint(
         tensors[key] = value.detach().cpu().contiguous()
     architecture = model.config.to_dict()
     meta = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "architecture": json.dumps(architecture)}
-    _atomic_write(st_path, lambda tmp: save_file(tensors, os.fspath(tmp), metadata=meta))
+    with atomic_output(st_path, overwrite=True) as tmp:
+        save_file(tensors, os.fspath(tmp), metadata=meta)
     document = dict(config or {})
     document.update(
         {
@@ -176,12 +164,13 @@ def save_checkpoint(
             "format_version": FORMAT_VERSION,
             "architecture": architecture,
             "has_training_state": bool(training_state),
-            "sha256": _sha256(st_path),
+            "sha256": file_sha256(st_path),
         }
     )
     document.setdefault("git", git_state())
     text = json.dumps(document, indent=2, sort_keys=False) + "\n"
-    _atomic_write(json_path, lambda tmp: tmp.write_text(text))
+    with atomic_output(json_path, overwrite=True) as tmp:
+        tmp.write_text(text)
     return st_path
 
 
@@ -240,7 +229,7 @@ def load_checkpoint(
         raise CheckpointError(f"invalid architecture in the config ({exc})", path=json_path) from None
     if expect is not None and architecture != expect:
         raise CheckpointError(f"holds architecture {architecture}, expected {expect}", path=json_path)
-    digest = _sha256(st_path)
+    digest = file_sha256(st_path)
     if document.get("sha256") != digest:
         raise CheckpointError(
             f"weights are corrupted or belong to another config: sha256 {digest[:12]}..., "

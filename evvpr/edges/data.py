@@ -23,7 +23,6 @@ the function for the layout), atomically.
 from __future__ import annotations
 
 import csv
-import hashlib
 import os
 import shutil
 import tempfile
@@ -35,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from evvpr.edges.checkpoint import file_sha256
 from evvpr.edges.canny import CannyConfig, canny_edges
 from evvpr.errors import DestinationExistsError, EventFormatError, EvvprError
 
@@ -165,14 +165,6 @@ class EdgePairs:
         )
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def represent_window(events, t_us: int, *, input_kind: str, dt_us: int, bins: int) -> np.ndarray:
     """The network input of the window centred at ``t_us``: float32 (C, H, W)."""
     from evvpr.represent import event_image, event_tensor
@@ -296,7 +288,7 @@ def build_pairs(paths: Sequence[str | os.PathLike[str]], config: PairsConfig = P
                     "path": os.fspath(path),
                     "targets_path": os.fspath(target_path),
                     "size_bytes": path.stat().st_size,
-                    "sha256": _sha256(path),
+                    "sha256": file_sha256(path),
                     "n_events": info.n_events,
                     "t_first_us": info.t_first_us,
                     "t_last_us": info.t_last_us,

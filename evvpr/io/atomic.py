@@ -29,12 +29,9 @@ def refuse_existing(path: str | os.PathLike[str], overwrite: bool) -> Path:
 
 
 def temporary_sibling(path: Path) -> Path:
-    """A new empty file next to ``path``, with the permissions of an ordinary new file."""
+    """A new empty file next to ``path`` (private until :func:`commit`)."""
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(name, 0o666 & ~umask)
     return Path(name)
 
 
@@ -42,7 +39,12 @@ def commit(tmp: Path, dst: Path, *, overwrite: bool) -> None:
     """Move the finished ``tmp`` to ``dst`` atomically (``tmp`` is gone afterwards).
 
     Without ``overwrite`` a ``dst`` that appeared in the meantime is never clobbered.
+    The file gets the permissions of an ordinary new file (``0o666`` less the umask),
+    whatever the writer created it with.
     """
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     if overwrite:
         os.replace(tmp, dst)
         return

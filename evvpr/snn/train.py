@@ -36,17 +36,18 @@ that weights are finite.
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import math
 import os
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from evvpr.edges.checkpoint import file_sha256
+from evvpr.io.atomic import atomic_output
 
 __all__ = [
     "SNN_FORMAT",
@@ -67,29 +68,6 @@ SNN_FORMAT_VERSION = 1
 
 
 # =================================================================== checkpoints
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def _atomic(dst: Path, write: Callable[[Path], None]) -> None:
-    from evvpr.io.atomic import commit, temporary_sibling
-
-    tmp = temporary_sibling(dst)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # the writer may have recreated the file with private permissions
-        commit(tmp, dst, overwrite=True)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def program_from_dicts(items: list[dict[str, Any]]) -> tuple:
@@ -151,7 +129,8 @@ def save_network(path: str | os.PathLike[str], net, *, config: dict[str, Any] | 
             raise ValueError(f"training-state keys must start with 'optim.', found {key!r}")
         tensors[key] = np.ascontiguousarray(np.asarray(value))
     meta = {"format": SNN_FORMAT, "format_version": str(SNN_FORMAT_VERSION)}
-    _atomic(st_path, lambda tmp: save_file(tensors, os.fspath(tmp), metadata=meta))
+    with atomic_output(st_path, overwrite=True) as tmp:
+        save_file(tensors, os.fspath(tmp), metadata=meta)
     document = dict(config or {})
     document.update({
         "format": SNN_FORMAT,
@@ -160,11 +139,12 @@ def save_network(path: str | os.PathLike[str], net, *, config: dict[str, Any] | 
         "output": net.output,
         "snn": net.config.to_dict(),
         "has_training_state": bool(training_state),
-        "sha256": _sha256(st_path),
+        "sha256": file_sha256(st_path),
     })
     document.setdefault("git", git_state())
     text = json.dumps(document, indent=2, default=_json_default) + "\n"
-    _atomic(json_path, lambda tmp: tmp.write_text(text))
+    with atomic_output(json_path, overwrite=True) as tmp:
+        tmp.write_text(text)
     return st_path
 
 
@@ -239,7 +219,7 @@ def load_network(path: str | os.PathLike[str], *, expect=None, training_state: b
         config = SNNConfig.from_dict(document["snn"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"invalid program or settings in the config ({exc})", path=json_path) from None
-    digest = _sha256(st_path)
+    digest = file_sha256(st_path)
     if document.get("sha256") != digest:
         raise CheckpointError(f"weights are corrupted or belong to another config: sha256 {digest[:12]}..., "
                               f"the config expects {str(document.get('sha256'))[:12]}...", path=st_path)

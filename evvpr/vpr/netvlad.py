@@ -33,7 +33,6 @@ fitted, training record, sha256 of the tensors file).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -46,6 +45,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from evvpr.edges.checkpoint import file_sha256, checkpoint_paths
 from evvpr.errors import EvvprError
 from evvpr.events import SensorSize
 from evvpr.io.atomic import atomic_output
@@ -548,11 +548,11 @@ class NetVladDescriptor:
         """Write ``NAME.safetensors`` and ``NAME.json`` (atomically); returns both paths."""
         from safetensors.torch import save_file
 
-        st_path, json_path = _checkpoint_paths(path)
+        st_path, json_path = checkpoint_paths(path)
         tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
         with atomic_output(st_path, overwrite=overwrite) as tmp:
             save_file(tensors, os.fspath(tmp), metadata={"format": CHECKPOINT_FORMAT})
-            digest = _sha256(tmp)
+            digest = file_sha256(tmp)
         meta = {
             "format": CHECKPOINT_FORMAT,
             "format_version": 1,
@@ -565,21 +565,6 @@ class NetVladDescriptor:
         with atomic_output(json_path, overwrite=overwrite) as tmp:
             tmp.write_text(json.dumps(meta, indent=1, default=str))
         return st_path, json_path
-
-
-def _checkpoint_paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
-    path = Path(path)
-    if path.suffix in (".safetensors", ".json"):
-        path = path.with_suffix("")
-    return path.with_name(path.name + ".safetensors"), path.with_name(path.name + ".json")
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _seeded_model(config: NetVladConfig, seed: int) -> NetVladNet:
@@ -651,7 +636,7 @@ def load_netvlad(path: str | os.PathLike[str], *, batch_size: int | None = None,
     ``NAME.safetensors``); checks the format, the checksum and every tensor shape."""
     from safetensors.torch import load_file
 
-    st_path, json_path = _checkpoint_paths(path)
+    st_path, json_path = checkpoint_paths(path)
     for p in (st_path, json_path):
         if not p.is_file():
             raise EvvprError("NetVLAD checkpoint file not found", path=p)
@@ -661,7 +646,7 @@ def load_netvlad(path: str | os.PathLike[str], *, batch_size: int | None = None,
         raise EvvprError(f"not a JSON file ({exc})", path=json_path) from None
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise EvvprError(f"expected format {CHECKPOINT_FORMAT!r}, found {meta.get('format')!r}", path=json_path)
-    if meta.get("sha256") and meta["sha256"] != _sha256(st_path):
+    if meta.get("sha256") and meta["sha256"] != file_sha256(st_path):
         raise EvvprError("sha256 differs from the one recorded in the JSON: the file is corrupted or replaced",
                          path=st_path)
     arch = dict(meta["architecture"])

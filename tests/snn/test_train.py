@@ -16,7 +16,8 @@ from evvpr.edges.checkpoint import CheckpointError, save_checkpoint
 from evvpr.edges.registry import RECONSTRUCTORS
 from evvpr.edges.unet import UNetConfig, build_unet
 from evvpr.snn.network import TensorShapeError, rate_forward
-from evvpr.snn.train import FitConfig, _sha256, fit, load_network, save_network
+from evvpr.edges.checkpoint import file_sha256
+from evvpr.snn.train import FitConfig, fit, load_network, save_network
 
 
 def _data(n=4, bins=2, hw=(16, 16), seed=0):
@@ -90,7 +91,7 @@ def test_bad_checkpoints(net, tmp_path):
     tensors["params.2.weight"][0, 0, 0, 0] = np.nan
     save_file(tensors, str(tmp_path / "nan.safetensors"), metadata={"format": "evvpr-snn-checkpoint"})
     doc = json.loads((tmp_path / "snn.json").read_text())
-    doc["sha256"] = _sha256(tmp_path / "nan.safetensors")
+    doc["sha256"] = file_sha256(tmp_path / "nan.safetensors")
     (tmp_path / "nan.json").write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match=r"'2': weight has 1 non-finite"):
         load_network(tmp_path / "nan")
