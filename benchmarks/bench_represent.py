@@ -34,7 +34,6 @@ for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MK
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -42,6 +41,11 @@ from pathlib import Path
 
 import numba
 import numpy as np
+
+import sys
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine, pin_one_core  # noqa: E402
 
 from evvpr.denoise import (
     background_activity_filter,
@@ -57,24 +61,6 @@ SIZE = SensorSize(260, 346)
 DT_US = 100_000
 BINS = 10
 T_US = 1_000_000  # sample time; window [0.9 s, 1.1 s)
-
-
-def pin_one_core() -> int | None:
-    if hasattr(os, "sched_setaffinity"):
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return cpu
-    return None
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def make_stream(n: int, t0: int, span: int, seed: int) -> Events:
@@ -171,7 +157,7 @@ def main() -> None:
     parser.add_argument("--output", type=Path, default=Path(__file__).with_suffix(".json"))
     args = parser.parse_args()
 
-    cpu = pin_one_core()
+    pin_one_core()
     numba.set_num_threads(1)
     import tonic
     import tonic.functional as tf
@@ -295,14 +281,7 @@ def main() -> None:
 
     report = {
         "benchmark": "bench_represent",
-        "machine": {
-            "cpu_model": cpu_model(),
-            "cpu_count": os.cpu_count(),
-            "pinned_cpu": cpu,
-            "numba_threads": numba.get_num_threads(),
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-        },
+        "machine": {**machine(("numba", "tonic")), "numba_threads": numba.get_num_threads()},
         "versions": {
             "evvpr": evvpr.__version__,
             "numpy": np.__version__,
