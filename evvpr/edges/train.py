@@ -39,7 +39,10 @@ from evvpr.edges.canny import CannyConfig
 from evvpr.edges.data import EdgePairs, PairsConfig, build_pairs
 from evvpr.edges.unet import UNetConfig
 
-__all__ = ["TrainConfig", "TrainResult", "load_train_config", "train_edges", "evaluate_pairs"]
+__all__ = ["TrainConfig", "TrainResult", "LR_SCHEDULES", "learning_rate", "load_train_config", "train_edges",
+           "evaluate_pairs"]
+
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,9 @@ class TrainConfig:
         Passes (paper: 100).
     lr
         Adam learning rate (paper: 1e-3).
+    lr_schedule
+        ``"constant"`` (the paper's) or ``"cosine"``: the rate falls from ``lr`` to 0
+        along half a cosine over all the run's steps.
     batch_size
         Crops per step.
     crop
@@ -96,6 +102,7 @@ class TrainConfig:
     pairs: PairsConfig = PairsConfig()
     epochs: int = 100
     lr: float = 1e-3
+    lr_schedule: str = "constant"
     batch_size: int = 8
     crop: tuple[int, int] | None = (128, 128)
     steps_per_epoch: int | None = None
@@ -124,6 +131,8 @@ class TrainConfig:
             raise ValueError(f"steps_per_epoch must be positive or None, found {self.steps_per_epoch}")
         if not self.lr > 0 or not self.pos_weight > 0:
             raise ValueError(f"lr and pos_weight must be positive, found {self.lr} and {self.pos_weight}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, found {self.lr_schedule!r}")
         if not self.ms_ssim_weight >= 0:
             raise ValueError(f"ms_ssim_weight must be >= 0, found {self.ms_ssim_weight}")
         if self.model.in_channels != self.pairs.channels:
@@ -148,7 +157,7 @@ _SECTIONS = {
     "data": {"train", "val", "target", "edges_group", "edges_suffix", "canny", "input_kind", "dt_us", "bins", "stride",
              "max_per_file", "min_events"},
     "model": {"widths", "in_channels", "dropout"},
-    "train": {"epochs", "lr", "batch_size", "crop", "steps_per_epoch", "flip", "pos_weight", "ms_ssim_weight", "seed",
+    "train": {"epochs", "lr", "lr_schedule", "batch_size", "crop", "steps_per_epoch", "flip", "pos_weight", "ms_ssim_weight", "seed",
               "val_max",
               "threads", "resume"},
 }
@@ -249,6 +258,13 @@ class TrainResult:
 
 
 # ====================================================================== pieces
+def learning_rate(config: TrainConfig, step: int, total: int) -> float:
+    """The learning rate of step ``step`` (0-based) of ``total`` under ``config.lr_schedule``."""
+    if config.lr_schedule == "cosine":
+        return 0.5 * config.lr * (1.0 + math.cos(math.pi * step / total))
+    return config.lr
+
+
 @contextlib.contextmanager
 def _reproducible(seed: int, threads: int | None) -> Iterator[None]:
     """Seeded torch generator, deterministic algorithms and a thread count, all restored after."""
@@ -440,6 +456,8 @@ def train_edges(config: TrainConfig | str | os.PathLike[str], *, progress: bool 
                 )
                 losses = []
                 for step in range(steps):
+                    for group in optimizer.param_groups:
+                        group["lr"] = learning_rate(config, epoch * steps + step, config.epochs * steps)
                     index = order[step * config.batch_size : (step + 1) * config.batch_size]
                     x, y = _batch(train_pairs, index, config.crop, config.flip, rng)
                     logits = model(torch.from_numpy(x))

@@ -9,6 +9,7 @@ and GPS fixes at 10 Hz.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
@@ -30,7 +31,7 @@ from evvpr.edges.data import (
     reconstruct_recording,
 )
 from evvpr.edges.registry import load_reconstructor
-from evvpr.edges.train import TrainConfig, load_train_config, train_edges
+from evvpr.edges.train import TrainConfig, learning_rate, load_train_config, train_edges
 from evvpr.edges.unet import UNetConfig
 from evvpr.errors import DestinationExistsError
 from evvpr.events import Events, SensorSize
@@ -278,6 +279,18 @@ def test_structure_term_in_the_loss(recordings, tmp_path):
     assert mixed.history[0]["train_loss"] > plain.history[0]["train_loss"]  # the added term is positive
     with pytest.raises(ValueError, match="ms_ssim_weight"):
         _tiny_config(recordings, tmp_path, ms_ssim_weight=-1.0)
+
+
+def test_cosine_learning_rate(recordings, tmp_path):
+    config = _tiny_config(recordings, tmp_path / "cosine", epochs=2, steps_per_epoch=2, lr_schedule="cosine")
+    assert [learning_rate(config, s, 4) for s in range(4)] == pytest.approx(
+        [1e-3, 0.5e-3 * (1 + np.cos(np.pi / 4)), 0.5e-3, 0.5e-3 * (1 + np.cos(3 * np.pi / 4))])
+    assert learning_rate(replace(config, lr_schedule="constant"), 3, 4) == config.lr
+    result = train_edges(config, progress=False)
+    groups = read_checkpoint_config(result.last)["training"]["optimizer_param_groups"]
+    assert groups[0]["lr"] == pytest.approx(learning_rate(config, 3, 4))  # the rate of the last step taken
+    with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine"):
+        _tiny_config(recordings, tmp_path, lr_schedule="step")
 
 
 def test_config_errors_are_clear(recordings, tmp_path):
