@@ -14,13 +14,17 @@ and writes into ``outdir``:
 
 Sizes (all at the DAVIS346's 346x260):
 
-======  ========  ==========  ============  =====================================
-size    route     places      window        use
-======  ========  ==========  ============  =====================================
-tiny    400 m     every 40 m  30 ms, 500 Hz tests and the demo (under a minute)
-small   1 km      every 20 m  30 ms, 1 kHz  quick experiments (minutes)
-full    3 km      every 10 m  50 ms, 1 kHz  experiments
-======  ========  ==========  ============  =====================================
+======  ========  ==========  ==================  ====================================
+size    route     places      events              use
+======  ========  ==========  ==================  ====================================
+tiny    400 m     every 40 m  t +- 30 ms, 500 Hz  tests and the demo (about a minute)
+small   1 km      every 20 m  t +- 30 ms, 1 kHz   quick experiments (minutes)
+full    3 km      every 10 m  t +- 50 ms, 1 kHz   experiments
+======  ========  ==========  ==================  ====================================
+
+Events are simulated around each place's APS frame at ``t`` (the window is centred
+on the frame, as Ev-ReconNet's ``[t - dt, t + dt)`` is), at the render rate given;
+the frames integrate the radiance over their exposure (motion blur).
 
 Everything follows from ``seed``: the same seed gives the same files, bit for
 bit, on one machine.
@@ -66,11 +70,12 @@ class WorldSpec:
     ahead_m
         No place within this distance of the route's end (the camera needs a street ahead).
     window_us, warmup_us, render_hz
-        Event window per place (ending at its APS frame), discarded warm-up before it,
+        Event window per place before its APS frame, discarded warm-up before that,
         rendering rate.
     window_after_us
-        Events also simulated this long after each place's frame (0: none); equal to
-        ``window_us`` centres the events on the frame.
+        Events also simulated this long after each place's frame; None (default): as
+        long as ``window_us``, so the events are centred on the frame, as the centred
+        representation window ``[t - dt, t + dt)`` expects; 0: events end at the frame.
     gps_hz, gps_sigma_m, gps_bias_m
         GPS rate and noise (white and slowly wandering), metres.
     mean_speed_mps
@@ -80,9 +85,9 @@ class WorldSpec:
     pixel
         Event pixel preset (:func:`sim.pixel.preset`).
     motion_blur
-        APS frames integrate the radiance over their exposure
+        APS frames integrate the radiance over their exposure, as a frame camera does
         (:class:`~sim.scenes.camera.ApsConfig`), as far back as ``warmup_us + window_us``
-        reaches; off: each frame reads one instant.
+        reaches (default); off: each frame reads one instant.
     """
 
     route_m: float
@@ -98,8 +103,13 @@ class WorldSpec:
     mean_speed_mps: float = 10.0
     conditions: tuple[str, ...] = BRISBANE_TRAVERSES
     pixel: str = "davis346"
-    motion_blur: bool = False
-    window_after_us: int = 0
+    motion_blur: bool = True
+    window_after_us: int | None = None
+
+    @property
+    def after_us(self) -> int:
+        """Events simulated after each frame, microseconds (see ``window_after_us``)."""
+        return self.window_us if self.window_after_us is None else int(self.window_after_us)
 
     def places(self) -> np.ndarray:
         """Arc lengths of the sampled places, metres."""
@@ -170,7 +180,7 @@ def drive_settings(spec: WorldSpec) -> DriveSettings:
     return DriveSettings(
         place_s_m=tuple(spec.places().tolist()), window_us=spec.window_us, warmup_us=spec.warmup_us,
         render_hz=spec.render_hz, gps_hz=spec.gps_hz, gps_sigma_m=spec.gps_sigma_m, gps_bias_m=spec.gps_bias_m,
-        pixel=spec.pixel, aps=ApsConfig(motion_blur=spec.motion_blur), window_after_us=spec.window_after_us,
+        pixel=spec.pixel, aps=ApsConfig(motion_blur=spec.motion_blur), window_after_us=spec.after_us,
     )
 
 
@@ -319,7 +329,8 @@ def synth(
         "spec": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(spec).items()},
         "sensor": {"name": "DAVIS346", "height": DAVIS346.size.height, "width": DAVIS346.size.width,
                    "f_px": DAVIS346.f_px, "cx": DAVIS346.cx, "cy": DAVIS346.cy, "height_m": DAVIS346.height_m},
-        "settings": {"window_us": settings.window_us, "warmup_us": settings.warmup_us,
+        "settings": {"window_us": settings.window_us, "window_after_us": settings.window_after_us,
+                     "warmup_us": settings.warmup_us,
                      "render_hz": settings.render_hz, "gps_hz": settings.gps_hz, "pixel": settings.pixel,
                      "event_gain": settings.event_gain, "aps": asdict(settings.aps), "edges": asdict(settings.edges)},
         "route": {

@@ -151,13 +151,15 @@ def test_files_hold_what_the_manifest_says(mini):
             assert np.array_equal(frames.t_us, tr["sample_t_us"])
             assert frames.data.shape == (len(tr["sample_t_us"]), 260, 346)
             assert len(r.gps()) == tr["n_gps"]
-            window = manifest.data["settings"]["window_us"]
-            ev = r.read()
-            # Events lie only in the windows [t_k - window, t_k).
-            t = ev.t_us
-            k = np.searchsorted(tr["sample_t_us"], t, side="right")
-            assert np.all(k < len(tr["sample_t_us"]))
-            assert np.all(t >= np.asarray(tr["sample_t_us"])[k] - window)
+            before = manifest.data["settings"]["window_us"]
+            after = manifest.data["settings"]["window_after_us"]
+            assert after == before  # by default centred on the frames
+            # Events lie only in the windows [t_k - before, t_k + after], on both sides of t_k.
+            t = r.read().t_us
+            samples = np.asarray(tr["sample_t_us"])
+            k = np.clip(np.searchsorted(samples, t - after, side="left"), 0, len(samples) - 1)
+            assert np.all((t >= samples[k] - before) & (t <= samples[k] + after))
+            assert np.any(t < samples[k]) and np.any(t > samples[k])
         with h5py.File(manifest.edges_file(tr["name"]), "r") as f:
             assert f["edges/t_us"].dtype == np.int64
             assert np.array_equal(f["edges/t_us"][()], tr["sample_t_us"])
@@ -292,7 +294,8 @@ def test_exposure_average_weights_renders_by_their_overlap():
 
 def test_motion_blur_smears_long_exposures_and_leaves_events_alone(tmp_path):
     spec = replace(MINI, conditions=("night",), window_us=20_000, warmup_us=14_000)
-    sharp = synth(tmp_path / "sharp", size=spec, seed=3)
+    assert spec.motion_blur  # the default
+    sharp = synth(tmp_path / "sharp", size=replace(spec, motion_blur=False), seed=3)
     blurred = synth(tmp_path / "blur", size=replace(spec, motion_blur=True), seed=3)
     with H5Reader(sharp.file("night")) as r0, H5Reader(blurred.file("night")) as r1:
         np.testing.assert_array_equal(r0.read().t_us, r1.read().t_us)  # the event pixels do not see the APS
@@ -309,7 +312,8 @@ def test_motion_blur_smears_long_exposures_and_leaves_events_alone(tmp_path):
 
 
 def test_events_after_the_frame_extend_the_window_only(tmp_path):
-    spec = replace(MINI, conditions=("daytime",))
+    spec = replace(MINI, conditions=("daytime",), window_after_us=0)
+    assert replace(spec, window_after_us=None).after_us == spec.window_us  # the default: centred
     before = synth(tmp_path / "before", size=spec, seed=3)
     centred = synth(tmp_path / "centred", size=replace(spec, window_after_us=6_000), seed=3)
     with H5Reader(before.file("daytime")) as r0, H5Reader(centred.file("daytime")) as r1:
