@@ -32,14 +32,15 @@ WORK = ROOT / "out" / "train_evreconnet_c"
 TRAIN_SEEDS, VAL_SEED, TEST_SEED = (1, 2, 3), 4, 5
 
 
-def make_worlds(window_after_us: int = 0) -> dict[int, Path]:
-    """The tiny worlds of every seed (built once); with ``window_after_us`` their events
-    also run past each frame (``worlds_after<N>us/``)."""
+def make_worlds(window_after_us: int | None = None) -> dict[int, Path]:
+    """The tiny worlds of every seed (built once, events centred on each frame as
+    ``sim.scenes`` builds them by default); with ``window_after_us`` their events run
+    that long past each frame instead (``worlds_after<N>us/``)."""
     from dataclasses import replace
 
     from sim.scenes.world import SIZES, synth
 
-    root = WORK / ("worlds" if not window_after_us else f"worlds_after{window_after_us}us")
+    root = WORK / ("worlds" if window_after_us is None else f"worlds_after{window_after_us}us")
     folders = {}
     for seed in (*TRAIN_SEEDS, VAL_SEED, TEST_SEED):
         folder = root / f"seed{seed}"
@@ -90,8 +91,8 @@ def main() -> None:
     parser.add_argument("--ship", action="store_true", help="copy the best checkpoint into evvpr/edges/weights/")
     parser.add_argument("--skip-train", action="store_true", help="score the shipped model without training")
     parser.add_argument("--config", type=Path, default=HERE / "config.toml", help="training config")
-    parser.add_argument("--window-after-us", type=int, default=0,
-                        help="worlds whose events also run this long past each frame (their own folder)")
+    parser.add_argument("--window-after-us", type=int, default=None,
+                        help="worlds whose events run this long past each frame (default: as long as before it)")
     parser.add_argument("--tag", default="", help="suffix of results.json (e.g. _centred)")
     args = parser.parse_args()
 
@@ -137,7 +138,7 @@ def main() -> None:
         "command": "uv run python experiments/train_evreconnet_c/run.py" + (" --ship" if args.ship else "")
         + (" --skip-train" if args.skip_train else "")
         + (f" --config {os.path.relpath(args.config.resolve(), ROOT)}" if args.config != HERE / "config.toml" else "")
-        + (f" --window-after-us {args.window_after_us}" if args.window_after_us else "")
+        + (f" --window-after-us {args.window_after_us}" if args.window_after_us is not None else "")
         + (f" --tag {args.tag}" if args.tag else ""),
         "worlds": {"train_seeds": TRAIN_SEEDS, "val_seed": VAL_SEED, "test_seed": TEST_SEED, "size": "tiny",
                    "window_after_us": args.window_after_us, "seconds": world_seconds},

@@ -153,8 +153,9 @@ def test_shipped_evreconnet_c_loads_by_name():
     assert checkpoint_paths(SHIPPED_WEIGHTS)[0].stat().st_size < 4 * 2**20  # "a few MB" at most
     recon = load_reconstructor("evreconnet-c")
     assert recon.model.config == UNetConfig()
-    assert recon.settings["dt_us"] == 100_000 and recon.input_kind == "event_image"
     config = read_checkpoint_config(SHIPPED_WEIGHTS)
+    # the window it was trained on: t +- 30 ms, the span of events the synthetic worlds simulate
+    assert recon.settings["dt_us"] == config["input"]["dt_us"] == 30_000 and recon.input_kind == "event_image"
     assert config["command"].startswith("uv run python experiments/train_evreconnet_c/run.py")
     assert not config["has_training_state"]
     out = recon(np.zeros((1, 1, 260, 346), np.float32))
