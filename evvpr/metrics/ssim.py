@@ -59,6 +59,7 @@ __all__ = [
     "WANG_2003_WEIGHTS",
     "ImageShapeError",
     "ssim",
+    "ssim_jax",
     "ms_ssim",
     "ms_ssim_min_size",
     "SSIM",
@@ -224,6 +225,48 @@ def ssim(
     g = _gaussian(win_size, sigma, xp.dtype, xp.device)
     values, _ = _ssim_cs(xp, yp, g, (k1 * data_range) ** 2, (k2 * data_range) ** 2)
     return _finish(values, batch, reduction, to_numpy)
+
+
+def ssim_jax(x, y, *, data_range: float, win_size: int = 11, sigma: float = 1.5, k1: float = 0.01,
+             k2: float = 0.03):
+    """:func:`ssim` for JAX arrays, per plane: differentiable and jittable, for losses.
+
+    The same window, banded filter matrices and moments as :func:`ssim` (the matrices
+    are built by its helpers, so the definition is shared); only the arithmetic is
+    JAX's, in the inputs' dtype.
+
+    Parameters
+    ----------
+    x, y
+        JAX arrays of one shape ``(..., H, W)``, ``H, W >= win_size``.
+    data_range, win_size, sigma, k1, k2
+        As for :func:`ssim`.
+
+    Returns
+    -------
+    jax.Array
+        Mean SSIM of every plane, shape ``(...)``.
+    """
+    import jax.numpy as jnp
+
+    _check_options(data_range, win_size, sigma)
+    if x.shape != y.shape:
+        raise ImageShapeError(f"x and y must have the same shape, found {tuple(x.shape)} and {tuple(y.shape)}")
+    if x.ndim < 2 or min(x.shape[-2:]) < win_size:
+        raise ImageShapeError(f"SSIM needs (..., H, W) images of at least {win_size}x{win_size} pixels, "
+                              f"found shape {tuple(x.shape)}")
+    g = _gaussian(win_size, sigma, torch.float64, torch.device("cpu"))
+    bh, bw = (jnp.asarray(_band(n, g).numpy(), dtype=x.dtype) for n in x.shape[-2:])
+
+    def blur(a):
+        return bh.T @ a @ bw
+
+    c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
+    mu_x, mu_y = blur(x), blur(y)
+    mu_xx, mu_yy, mu_xy = mu_x * mu_x, mu_y * mu_y, mu_x * mu_y
+    s_xx, s_yy, s_xy = blur(x * x) - mu_xx, blur(y * y) - mu_yy, blur(x * y) - mu_xy
+    ssim_map = (2 * mu_xy + c1) / (mu_xx + mu_yy + c1) * (2 * s_xy + c2) / (s_xx + s_yy + c2)
+    return ssim_map.mean(axis=(-2, -1))
 
 
 def ms_ssim(

@@ -311,6 +311,9 @@ class FitConfig:
         Frames simulated together in validation.
     remat
         Recompute time steps in the backward pass (memory bounded by one step, slower).
+    ssim_weight
+        Adds ``ssim_weight * (1 - SSIM)`` of the crops' edge probabilities
+        (:func:`evvpr.metrics.ssim.ssim_jax`) to the MSE (0: the paper's MSE alone).
     """
 
     epochs: int = 30
@@ -326,6 +329,7 @@ class FitConfig:
     val_max: int | None = 8
     val_batch: int = 2
     remat: bool = False
+    ssim_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in ("rate", "surrogate"):
@@ -335,6 +339,8 @@ class FitConfig:
                 raise ValueError(f"{name} must be positive, found {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, found {self.lr}")
+        if not self.ssim_weight >= 0:
+            raise ValueError(f"ssim_weight must be >= 0, found {self.ssim_weight}")
         if self.crop is not None:
             crop = tuple(int(c) for c in self.crop)
             if len(crop) != 2 or min(crop) < 1:
@@ -348,7 +354,8 @@ class FitConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["crop"] = list(self.crop) if self.crop else None
-        d["loss"] = "mean squared error of sigmoid(logit) against the edge map"
+        d["loss"] = "mean squared error of sigmoid(logit) against the edge map" + (
+            f" + {self.ssim_weight} (1 - SSIM of the probabilities)" if self.ssim_weight else "")
         d["optimizer"] = "Adam (optax)"
         return d
 
@@ -362,12 +369,15 @@ class FitResult:
     net
         Network after the last epoch.
     best
-        Network with the best validation score (``net`` without validation pairs).
+        Network with the best validation score, the starting network included
+        (``best_epoch`` 0: no epoch improved on it); ``net`` without validation pairs.
     history
         Per epoch: ``epoch``, ``train_loss``, ``seconds`` and, when validated,
         ``val_loss``, ``val_score``, ``val_metric``.
     best_epoch, best_score
         Epoch and score of ``best`` (0 and NaN without validation).
+    start_score
+        Validation score of the starting network (NaN without validation).
     checkpoints
         Paths written (``best``, ``last``) when ``out_dir`` was given.
     """
@@ -379,10 +389,13 @@ class FitResult:
     best_score: float = float("nan")
     checkpoints: dict[str, Path] = field(default_factory=dict)
     seconds: float = 0.0
+    start_score: float = float("nan")
 
 
-def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | None = None, remat: bool = False):
-    """MSE of ``sigmoid(logit)`` against ``y`` for prepared inputs ``x`` (T, N, H, W, 1), ``y`` (N, H, W)."""
+def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | None = None, remat: bool = False,
+            ssim_weight: float = 0.0):
+    """MSE of ``sigmoid(logit)`` against ``y`` for prepared inputs ``x`` (T, N, H, W, 1), ``y`` (N, H, W),
+    plus ``ssim_weight * (1 - SSIM)`` of the same probabilities."""
     from dataclasses import replace
 
     import jax
@@ -393,7 +406,12 @@ def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | 
     res = simulate(replace(net, params=params), x, key=key, mode=mode, steps_per_bin=steps_per_bin, remat=remat,
                    prepared=True)
     p = jax.nn.sigmoid(res.logits[:, 0])
-    return jnp.mean((p - y) ** 2)
+    loss = jnp.mean((p - y) ** 2)
+    if ssim_weight:
+        from evvpr.metrics.ssim import ssim_jax
+
+        loss = loss + ssim_weight * (1.0 - jnp.mean(ssim_jax(p, y.astype(p.dtype), data_range=1.0)))
+    return loss
 
 
 def _crops(inputs, targets, stats, index, crop, flip, rng):
@@ -526,6 +544,8 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
         out.mkdir(parents=True, exist_ok=True)
     history: list[dict[str, Any]] = []
     best_params, best_score, best_epoch = params, -math.inf, 0
+    if validate:
+        best_score = start_score = evaluate(net, val_inputs, val_targets, batch=config.val_batch)["score"]
     checkpoints: dict[str, Path] = {}
     base = {**(extra or {}), "training": {**config.to_dict()}}
     bar = tqdm(total=config.epochs * steps, disable=None if progress is None else not progress, unit="step",
@@ -542,7 +562,8 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
                 x, y, st = _crops(inputs, targets, stats, index, config.crop, config.flip, rng)
                 xp = prepare_input(net, x, stats=st if net.config.input_norm == "standardize" else None)
                 params, opt_state, loss = train_step(params, opt_state, train_net, xp, y, jax.random.fold_in(key, step_no),
-                                                     mode=sim_mode, remat=config.remat, lr=float(config.lr))
+                                                     mode=sim_mode, remat=config.remat, lr=float(config.lr),
+                                                     ssim_weight=float(config.ssim_weight))
                 step_no += 1
                 losses.append(float(loss))
                 bar.update(1)
@@ -573,7 +594,7 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
     final = _with_params(net, params)
     best = _with_params(net, best_params) if validate else final
     return FitResult(final, best, history, best_epoch, best_score if validate else float("nan"), checkpoints,
-                     time.perf_counter() - started)
+                     time.perf_counter() - started, start_score if validate else float("nan"))
 
 
 @functools.cache
@@ -582,9 +603,10 @@ def _train_step_fn():
     import jax
     import optax
 
-    @functools.partial(jax.jit, static_argnames=("mode", "remat", "lr"))
-    def train_step(params, opt_state, net, x, y, key, *, mode, remat, lr):
-        loss, grads = jax.value_and_grad(loss_fn)(params, net, x, y, key, mode=mode, remat=remat)
+    @functools.partial(jax.jit, static_argnames=("mode", "remat", "lr", "ssim_weight"))
+    def train_step(params, opt_state, net, x, y, key, *, mode, remat, lr, ssim_weight):
+        loss, grads = jax.value_and_grad(loss_fn)(params, net, x, y, key, mode=mode, remat=remat,
+                                                  ssim_weight=ssim_weight)
         updates, opt_state = optax.adam(lr).update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 

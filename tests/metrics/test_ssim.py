@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from evvpr.errors import EvvprError
-from evvpr.metrics.ssim import ImageShapeError, MSSSIM, WANG_2003_WEIGHTS, ms_ssim, ms_ssim_min_size, ssim
+from evvpr.metrics.ssim import (
+    ImageShapeError, MSSSIM, WANG_2003_WEIGHTS, ms_ssim, ms_ssim_min_size, ssim, ssim_jax,
+)
 
 pytorch_msssim = pytest.importorskip("pytorch_msssim")
 skimage_metrics = pytest.importorskip("skimage.metrics")
@@ -160,6 +162,31 @@ def test_torch_version_is_differentiable():
     with torch.no_grad():
         stepped = 1 - ms_ssim(a - 1e-3 * a.grad / a.grad.abs().max(), torch.tensor(ya), data_range=1.0)
     assert stepped < loss
+
+
+def test_jax_ssim_matches_skimage_and_the_torch_definition(drive_frames):
+    import jax
+    import jax.numpy as jnp
+
+    x, y = _noisy_pair((3, 64, 70), 5)
+    ours = np.asarray(jax.jit(lambda a, b: ssim_jax(a, b, data_range=1.0))(jnp.asarray(x, jnp.float32),
+                                                                          jnp.asarray(y, jnp.float32)))
+    assert ours.shape == (3,)
+    np.testing.assert_allclose(ours, ssim(x, y, data_range=1.0, reduction="none"), atol=1e-5)
+    np.testing.assert_allclose(ours, [_skimage_ssim(a, b, 1.0) for a, b in zip(x, y)], atol=1e-5)
+    a, b = (jnp.asarray(f, jnp.float32) for f in drive_frames[:2])
+    assert abs(float(ssim_jax(a, b, data_range=255)) - _skimage_ssim(drive_frames[0], drive_frames[1], 255)) < 1e-4
+    assert float(ssim_jax(a, a, data_range=255)) == pytest.approx(1.0, abs=1e-6)
+    # differentiable: a small step along the gradient raises the score
+    xj, yj = jnp.asarray(x[0]), jnp.asarray(y[0])
+    grad = jax.grad(lambda v: ssim_jax(v, yj, data_range=1.0))(xj)
+    assert bool(jnp.all(jnp.isfinite(grad)))
+    assert float(ssim_jax(xj + 1e-2 * grad / jnp.abs(grad).max(), yj, data_range=1.0)) > float(
+        ssim_jax(xj, yj, data_range=1.0))
+    with pytest.raises(ImageShapeError, match="at least 11x11"):
+        ssim_jax(jnp.zeros((8, 20)), jnp.zeros((8, 20)), data_range=1.0)
+    with pytest.raises(ImageShapeError, match="same shape"):
+        ssim_jax(jnp.zeros((20, 20)), jnp.zeros((20, 21)), data_range=1.0)
 
 
 def test_default_weights_and_min_size():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import jax
 import numpy as np
@@ -60,6 +61,22 @@ def test_surrogate_mode_trains(net):
                                    lr=1e-2), val_inputs=x[:2], val_targets=y[:2])
     assert np.isfinite([h["train_loss"] for h in res.history]).all()
     assert res.history[-1]["val_metric"] == "ssim" and 0 <= res.best_score <= 1
+
+
+def test_ssim_term_and_the_start_as_a_candidate(net):
+    x, y = _data(seed=2)
+    plain = fit(net, x, y, replace(FIT, epochs=1))
+    mixed = fit(net, x, y, replace(FIT, epochs=1, ssim_weight=0.5))
+    assert mixed.history[0]["train_loss"] > plain.history[0]["train_loss"]  # the added term is positive
+    assert replace(FIT, ssim_weight=0.5).to_dict()["loss"].endswith("+ 0.5 (1 - SSIM of the probabilities)")
+    with pytest.raises(ValueError, match="ssim_weight"):
+        FitConfig(ssim_weight=-1.0)
+    # a destructive learning rate: no epoch beats the starting network, which is kept as the best
+    res = fit(net, x, y, replace(FIT, lr=50.0), val_inputs=x[:2], val_targets=y[:2])
+    assert res.best_epoch == 0 and res.best_score == res.start_score
+    assert all(h["val_score"] < res.start_score for h in res.history)
+    for name in net.params:
+        np.testing.assert_array_equal(np.asarray(res.best.params[name]["weight"]), np.asarray(net.params[name]["weight"]))
 
 
 def test_wrong_bins_raise(net):
