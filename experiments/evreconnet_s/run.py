@@ -99,12 +99,21 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=HERE / "config.toml")
     parser.add_argument("--ship", action="store_true", help="write the best SNN to evvpr/edges/weights/evreconnet_s")
     parser.add_argument("--epochs", type=int, default=None, help="override [train] epochs")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="change one config value (a TOML value), e.g. train.lr=1e-3; repeatable")
     parser.add_argument("--tag", default="", help="suffix of results.json / curve.csv (e.g. _epochs10)")
     args = parser.parse_args()
     started = time.perf_counter()
     cfg = tomllib.loads(args.config.read_text())
     if args.epochs is not None:
         cfg["train"]["epochs"] = args.epochs
+    for item in args.set:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        sections = [k for k, v in cfg.items() if isinstance(v, dict)]
+        if section not in sections or not name or not value:
+            parser.error(f"--set {item!r}: expected SECTION.KEY=VALUE with SECTION one of {', '.join(sections)}")
+        cfg[section][name] = tomllib.loads(f"v = {value}")["v"]
     base = args.config.resolve().parent
 
     import jax
@@ -167,12 +176,14 @@ def main() -> None:
         t0 = time.perf_counter()
         fit_cfg = FitConfig(epochs=t["epochs"], lr=t["lr"], batch_size=t["batch_size"], crop=tuple(t["crop"]),
                             mode=mode, steps_per_bin=t["steps_per_bin"], seed=t["seed"],
+                            ssim_weight=t.get("ssim_weight", 0.0),
                             val_max=t.get("val_max") if val is not None else None)
         res = fit(net0, train.inputs, train.targets, fit_cfg, progress=False,
                   val_inputs=None if val is None else val.inputs, val_targets=None if val is None else val.targets)
         train_s = time.perf_counter() - t0
         scores = evaluate(res.best, test.inputs, test.targets)
-        trained[mode] = {"net": res.best, "best_epoch": res.best_epoch, "history": res.history, "train_s": train_s,
+        trained[mode] = {"net": res.best, "best_epoch": res.best_epoch, "start_val_score": res.start_score,
+                         "history": res.history, "train_s": train_s,
                          "score_s": time.perf_counter() - t0 - train_s, "config": fit_cfg.to_dict()}
         results_ms[f"evreconnet-s retrained ({mode})"] = scores
         print(f"retrained ({mode}): MS-SSIM {scores['score']:.4f}, {train_s:.0f} s training", flush=True)
@@ -257,6 +268,7 @@ def main() -> None:
         "command": "uv run python experiments/evreconnet_s/run.py" + (" --ship" if args.ship else "")
                    + (f" --epochs {args.epochs}" if args.epochs is not None else "")
                    + (f" --config {os.path.relpath(args.config, ROOT)}" if args.config != HERE / "config.toml" else "")
+                   + "".join(f" --set {item}" for item in args.set)
                    + (f" --tag {args.tag}" if args.tag else ""),
         "cnn": cnn_info,
         "data": {"train_files": [os.path.relpath(p, ROOT) for p in train_files], "n_train": len(train),
@@ -267,7 +279,8 @@ def main() -> None:
         "table_iv_ms_ssim_per_condition": table_iv,
         "table_v_ms_ssim_mean": table_v,
         "training": {m: {"history": v["history"], "train_s": v["train_s"], "config": v["config"],
-                         "best_epoch": v["best_epoch"]} for m, v in trained.items()},
+                         "best_epoch": v["best_epoch"], "start_val_score": v["start_val_score"]}
+                     for m, v in trained.items()},
         "best_mode": best_mode,
         "targets": {
             "retraining_beats_converted": s_ms > s0["score"],
