@@ -219,8 +219,9 @@ def off_dataset_descriptor(cfg: dict, base: Path, out: Path, started: float):
     e, w = cfg["evaluate"], cfg["world_off"]
     spec = world_spec("reduced", {k: v for k, v in w.items() if k != "seed"})
     folder = (base / cfg["worlds_dir"]).resolve() / world_name("reduced", spec, w["seed"])
-    record = {"world": world_name("reduced", spec, w["seed"]), "train": cfg["train_off"],
-              "descriptor": e["descriptor"], "seed": e["seed"]}
+    record = {"world": world_name("reduced", spec, w["seed"]),
+              "spec": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(spec).items()},
+              "train": cfg["train_off"], "descriptor": e["descriptor"], "seed": e["seed"]}
     stem = out / "off_dataset" / "netvlad"
     record_path = stem.with_name("record.json")
     if record_path.is_file() and json.loads(record_path.read_text()).get("settings") == record:
