@@ -138,7 +138,7 @@ def test_represent_and_denoise_commands(tmp_path, capsys):
 
 
 def test_edges_on_real_recording_and_simulated_video(real_file, tmp_path, capsys):
-    from evvpr.edges import read_edges
+    from evvpr.edges import load_reconstructor, read_edges
 
     rec = tmp_path / "dvx.h5"
     assert main(["convert", str(real_file("dvxplorer_320x240.aedat4")), str(rec)]) == 0
@@ -148,8 +148,10 @@ def test_edges_on_real_recording_and_simulated_video(real_file, tmp_path, capsys
         info = reader.info()
     edges = read_edges(out)
     times, images = edges["t_us"], edges["data"]
-    # Windows of +-0.1 s every 0.1 s inside a 0.59 s recording: t_first + 0.1 s ... t_last - 0.1 s.
-    expected = np.arange(info.t_first_us + 100_000, info.t_last_us + 1 - 100_000 + 1, 100_000)
+    # Whole windows of the model's +-dt every 0.1 s inside a 0.59 s recording: t_first + dt ... t_last - dt.
+    dt = load_reconstructor("evreconnet-c").settings["dt_us"]
+    expected = np.arange(info.t_first_us + dt, info.t_last_us + 1 - dt + 1, 100_000)
+    assert len(expected) >= 4
     assert np.array_equal(times, expected)
     assert images.shape == (len(expected), 240, 320)
 
