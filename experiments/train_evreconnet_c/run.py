@@ -19,9 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
-from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
@@ -74,16 +72,13 @@ def score_test_world(folder: Path, model) -> dict:
 
 
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "torch": version("torch"), "numpy": version("numpy")}
+    """benchmarks/common.py's machine description, with the load average."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("evvpr_bench_common", ROOT / "benchmarks" / "common.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return {**module.machine(("torch",)), "load_average": [round(x, 2) for x in os.getloadavg()]}
 
 
 def main() -> None:
