@@ -157,9 +157,8 @@ _SECTIONS = {
     "data": {"train", "val", "target", "edges_group", "edges_suffix", "canny", "input_kind", "dt_us", "bins", "stride",
              "max_per_file", "min_events"},
     "model": {"widths", "in_channels", "dropout"},
-    "train": {"epochs", "lr", "lr_schedule", "batch_size", "crop", "steps_per_epoch", "flip", "pos_weight", "ms_ssim_weight", "seed",
-              "val_max",
-              "threads", "resume"},
+    "train": {"epochs", "lr", "lr_schedule", "batch_size", "crop", "steps_per_epoch", "flip", "pos_weight",
+              "ms_ssim_weight", "seed", "val_max", "threads", "resume"},
 }
 
 

@@ -544,10 +544,13 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
         out.mkdir(parents=True, exist_ok=True)
     history: list[dict[str, Any]] = []
     best_params, best_score, best_epoch = params, -math.inf, 0
-    if validate:
-        best_score = start_score = evaluate(net, val_inputs, val_targets, batch=config.val_batch)["score"]
     checkpoints: dict[str, Path] = {}
     base = {**(extra or {}), "training": {**config.to_dict()}}
+    if validate:
+        best_score = start_score = evaluate(net, val_inputs, val_targets, batch=config.val_batch)["score"]
+        if out is not None:  # the start is the best until an epoch beats it
+            checkpoints["best"] = save_network(out / "best", net, config={
+                **base, "training": {**base["training"], "epoch": 0, "start_val_score": start_score}})
     bar = tqdm(total=config.epochs * steps, disable=None if progress is None else not progress, unit="step",
                desc="training snn", leave=False)
     step_no = 0

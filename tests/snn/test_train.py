@@ -63,7 +63,7 @@ def test_surrogate_mode_trains(net):
     assert res.history[-1]["val_metric"] == "ssim" and 0 <= res.best_score <= 1
 
 
-def test_ssim_term_and_the_start_as_a_candidate(net):
+def test_ssim_term_and_the_start_as_a_candidate(net, tmp_path):
     x, y = _data(seed=2)
     plain = fit(net, x, y, replace(FIT, epochs=1))
     mixed = fit(net, x, y, replace(FIT, epochs=1, ssim_weight=0.5))
@@ -72,8 +72,9 @@ def test_ssim_term_and_the_start_as_a_candidate(net):
     with pytest.raises(ValueError, match="ssim_weight"):
         FitConfig(ssim_weight=-1.0)
     # a destructive learning rate: no epoch beats the starting network, which is kept as the best
-    res = fit(net, x, y, replace(FIT, lr=50.0), val_inputs=x[:2], val_targets=y[:2])
+    res = fit(net, x, y, replace(FIT, lr=50.0), val_inputs=x[:2], val_targets=y[:2], out_dir=tmp_path)
     assert res.best_epoch == 0 and res.best_score == res.start_score
+    assert load_network(res.checkpoints["best"])[1]["training"]["epoch"] == 0
     assert all(h["val_score"] < res.start_score for h in res.history)
     for name in net.params:
         np.testing.assert_array_equal(np.asarray(res.best.params[name]["weight"]), np.asarray(net.params[name]["weight"]))
