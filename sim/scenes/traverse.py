@@ -116,6 +116,15 @@ class DriveSettings:
     edges: EdgeConfig = EdgeConfig()
     intrinsics: Intrinsics = DAVIS346
 
+    def __post_init__(self) -> None:
+        if not self.window_us > 0:
+            raise ValueError(f"window_us must be > 0 us, found {self.window_us}")
+        for name in ("warmup_us", "window_after_us"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0 us, found {getattr(self, name)}")
+        if not self.render_hz > 0:
+            raise ValueError(f"render_hz must be > 0, found {self.render_hz}")
+
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:

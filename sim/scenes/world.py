@@ -300,9 +300,9 @@ def synth(
         for target in targets:
             if target.exists():
                 raise DestinationExistsError("exists; pass overwrite=True (--overwrite) to replace it", path=target)
+    settings = drive_settings(spec)  # bad windows raise here, before anything is written
     out.mkdir(parents=True, exist_ok=True)
     world = make_world(seed, spec)
-    settings = drive_settings(spec)
     specs = traverse_specs(world, names)
     jobs = [(world, t, settings, out / f"{t.name}.h5", out / f"{t.name}_edges.h5", overwrite) for t in specs]
     if workers == 1:

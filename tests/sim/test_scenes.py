@@ -311,6 +311,15 @@ def test_motion_blur_smears_long_exposures_and_leaves_events_alone(tmp_path):
     assert not np.array_equal(f0, f1) and sharpness(f1) < sharpness(f0)
 
 
+def test_bad_windows_fail_before_anything_is_written(tmp_path):
+    for change, match in (({"window_after_us": -5_000}, "window_after_us must be >= 0 us, found -5000"),
+                          ({"window_us": 0}, "window_us must be > 0 us, found 0"),
+                          ({"warmup_us": -1}, "warmup_us must be >= 0 us")):
+        with pytest.raises(ValueError, match=match):
+            synth(tmp_path / "bad", size=replace(MINI, **change), seed=3)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_events_after_the_frame_extend_the_window_only(tmp_path):
     spec = replace(MINI, conditions=("daytime",), window_after_us=0)
     assert replace(spec, window_after_us=None).after_us == spec.window_us  # the default: centred
