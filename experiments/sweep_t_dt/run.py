@@ -80,16 +80,13 @@ def register_settings(bins: list[int], dt_us: int, steps_per_bin: int | None) ->
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=HERE / "config.toml")
-    parser.add_argument("--size", choices=["reduced", "full", "small", "tiny"], default=None)
-    parser.add_argument("--dataset", choices=["synthetic", "brisbane", "ddd17"], default=None)
-    parser.add_argument("--root", default=None, help="local copy of Brisbane-Event-VPR or DDD17")
-    parser.add_argument("--results", type=Path, default=None, help="results file (default: results.json here)")
+    tables = _tables()
+    tables.source_arguments(parser)
     args = parser.parse_args()
     cfg = tomllib.loads(args.config.read_text())
     base = args.config.resolve().parent
     out = (base / cfg["out_dir"]).resolve()
     started = time.perf_counter()
-    tables = _tables()
     log = tables.log
 
     from evvpr.vpr.evaluate import evaluate

@@ -294,15 +294,20 @@ def table(r: dict[str, dict[str, float]], methods: list[str], labels: dict[str, 
 
 
 # ================================================================= main
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", type=Path, default=HERE / "config.toml")
+def source_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that pick the traverses and the results file (shared with ``sweep_t_dt``)."""
     parser.add_argument("--size", choices=["reduced", "full", "small", "tiny"], default=None,
                         help="synthetic world size (default: the config's)")
     parser.add_argument("--dataset", choices=["synthetic", "brisbane", "ddd17"], default=None)
     parser.add_argument("--root", default=None, help="local copy of Brisbane-Event-VPR or DDD17")
-    parser.add_argument("--regimes", default="off-dataset,on-dataset")
     parser.add_argument("--results", type=Path, default=None, help="results file (default: results.json here)")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=HERE / "config.toml")
+    source_arguments(parser)
+    parser.add_argument("--regimes", default="off-dataset,on-dataset")
     args = parser.parse_args()
     cfg = tomllib.loads(args.config.read_text())
     base = args.config.resolve().parent
