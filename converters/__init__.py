@@ -1,9 +1,11 @@
-"""Model conversion: torch CNNs to JAX spiking networks (:mod:`evvpr.snn.network`).
+"""Model conversion: torch CNNs to JAX spiking networks (:mod:`evvpr.snn.network`), and export.
 
 :func:`convert` and :class:`ConvertConfig` (:mod:`converters.torch_to_jax`), the
-converter registry :data:`CONVERTERS` (:mod:`converters.registry`) and firing-rate
-scaling (:mod:`converters.normalize`). Importing this package imports torch only
-when a conversion runs.
+converter registry :data:`CONVERTERS` (:mod:`converters.registry`), firing-rate
+scaling (:mod:`converters.normalize`) and export of the CNN to ONNX and of the
+spiking network to NIR (:func:`to_onnx`, :func:`to_nir`, :func:`write_nir`,
+:mod:`converters.export`). Importing this package imports torch only when a
+conversion or an ONNX export runs.
 """
 
 from converters.registry import CONVERTERS, ConversionError, LayerConverter, TypeRegistry
@@ -12,16 +14,38 @@ __all__ = [
     "CONVERTERS",
     "ConversionError",
     "ConvertConfig",
+    "ExportError",
     "LayerConverter",
+    "NIRExport",
+    "NIRUnsupportedError",
     "TypeRegistry",
+    "Unsupported",
     "convert",
     "convert_checkpoint",
+    "export_model",
+    "to_nir",
+    "to_onnx",
+    "write_nir",
 ]
+
+_LAZY = {
+    "ConvertConfig": "converters.torch_to_jax",
+    "convert": "converters.torch_to_jax",
+    "convert_checkpoint": "converters.torch_to_jax",
+    "ExportError": "converters.export",
+    "NIRExport": "converters.export",
+    "NIRUnsupportedError": "converters.export",
+    "Unsupported": "converters.export",
+    "export_model": "converters.export",
+    "to_nir": "converters.export",
+    "to_onnx": "converters.export",
+    "write_nir": "converters.export",
+}
 
 
 def __getattr__(name):
-    if name in ("ConvertConfig", "convert", "convert_checkpoint"):
-        from converters import torch_to_jax
+    if name in _LAZY:
+        import importlib
 
-        return getattr(torch_to_jax, name)
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'converters' has no attribute {name!r}")

@@ -278,6 +278,22 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from converters.export import DEFAULT_IMAGE_SIZE, FORMATS, ExportError, export_model
+
+    fmt = args.format
+    if fmt is None:
+        fmt = Path(args.out).suffix.lstrip(".").lower()
+        if fmt not in FORMATS:
+            raise ExportError(f"cannot tell the format from {args.out!r}; pass --format {'|'.join(FORMATS)}")
+    report = export_model(args.model, args.out, format=fmt, strict=not args.partial,
+                          image_size=args.size if args.size is not None else DEFAULT_IMAGE_SIZE,
+                          overwrite=args.overwrite)
+    for line in report.lines():
+        print(line)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     from evvpr.io import FORMATS
@@ -402,6 +418,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps-per-bin", type=int, metavar="K", help="SNN simulation steps per bin (default: its own)")
     p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     p.add_argument("--overwrite", action="store_true")
+
+    from converters.export import FORMATS as EXPORT_FORMATS
+
+    p = add("export", _cmd_export, "write an edge network as ONNX (the CNN) or NIR (the spiking network)")
+    p.add_argument("model", help="evreconnet-c, evreconnet-s, or a CNN or SNN checkpoint path")
+    p.add_argument("out", help="file to write (.onnx or .nir)")
+    p.add_argument("--format", choices=EXPORT_FORMATS,
+                   help="onnx or nir (default: from OUT's suffix); nir converts a CNN to spiking neurons first")
+    p.add_argument("--partial", action="store_true",
+                   help="NIR: export the ops NIR can express and list the rest (default: fail naming them)")
+    p.add_argument("--size", type=_size, metavar="HxW",
+                   help="input size, height first: of the NIR graph, of the ONNX example input (default 260x346)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
 
     p = add("train-edges", _cmd_train_edges, "train an edge reconstructor from a TOML config")
     p.add_argument("config", help="CONFIG.toml (see experiments/train_evreconnet_c/config.toml)")
