@@ -69,7 +69,7 @@ class ConvertConfig:
         :func:`converters.normalize.data_scales`).
     percentile
         Percentile of ``"data"`` normalisation (default 99.9).
-    steps_per_bin, bins, dt, readout, input_norm, input_scale
+    steps_per_bin, bins, dt, readout, input_norm, input_scale, presentation
         How the network is presented event tensors, see
         :class:`~evvpr.snn.network.SNNConfig`.
     pool
@@ -89,6 +89,7 @@ class ConvertConfig:
     readout: Readout = Readout(tau=0.010, rule="mean")
     input_norm: str = "standardize"
     input_scale: float = 1.0
+    presentation: str = "bins"
     pool: str = "max"
 
     def __post_init__(self) -> None:
@@ -102,7 +103,8 @@ class ConvertConfig:
         return SNNConfig(
             neuron=self.neuron, neuron_params=tuple(self.neuron_params), synapse_tau=float(self.synapse_tau),
             dt=float(self.dt), steps_per_bin=self.steps_per_bin, bins=self.bins, readout=self.readout,
-            input_norm=self.input_norm, input_scale=float(self.input_scale), max_rate=float(self.max_rate),
+            input_norm=self.input_norm, input_scale=float(self.input_scale),
+            presentation=self.presentation, max_rate=float(self.max_rate),
             normalization=self.normalization, percentile=float(self.percentile),
         )
 

@@ -33,7 +33,10 @@ is a linear op with weights ``1 / k^2`` that a chip can fold into the next layer
 
 Presentation (:func:`simulate`): the ``T`` bins of an event tensor are normalised
 (:func:`prepare_input`) and presented one after another, each held for
-``steps_per_bin`` steps of ``dt``; nothing is reset between bins. The output
+``steps_per_bin`` steps of ``dt``; nothing is reset between bins. Each presented
+bin holds that bin's events (``presentation = "bins"``) or the running mean of the
+bins so far (``"cumulative"``: the input accumulates the window's events, and the
+last bin is what the CNN sees). The output
 (the final convolution's logit) goes through the output synapse of
 ``SNNConfig.readout`` (:class:`~evvpr.snn.run.Readout`); the default rule is the
 mean of the synapse output over every step of a bin, and the inference's logit is
@@ -71,6 +74,7 @@ from evvpr.snn.synapses import LowpassParams, lowpass_init, lowpass_step
 
 __all__ = [
     "MODES",
+    "PRESENTATIONS",
     "Concat",
     "Conv",
     "ConvTranspose",
@@ -96,6 +100,8 @@ __all__ = [
 ]
 
 _DN = ("NHWC", "HWIO", "NHWC")
+PRESENTATIONS = ("bins", "cumulative")
+"""What each presented bin holds (:attr:`SNNConfig.presentation`)."""
 MODES = ("spiking", "rate", "surrogate")
 """Simulation modes: spiking neurons; their rate models; spiking forward with the rate derivative backward."""
 
@@ -251,6 +257,12 @@ class SNNConfig:
         ``b_i * input_scale``.
     input_scale
         Factor of ``input_norm = "scale"``.
+    presentation
+        What bin ``i`` of the presentation shows: ``"bins"``, the events of bin ``i``
+        alone; ``"cumulative"``, the running mean ``(b_0 + ... + b_i) / (i + 1)`` of
+        the bins so far, before ``input_norm``, so the input holds every event seen
+        since the window opened and the last bin shows the whole window at the
+        CNN's scale (the standardised event-count image under ``"standardize"``).
     max_rate
         Firing rate, Hz, that the rate scaling aims at (recorded; the scales are in
         the network).
@@ -271,6 +283,7 @@ class SNNConfig:
     readout: Readout = Readout(tau=0.010, rule="mean")
     input_norm: str = "standardize"
     input_scale: float = 1.0
+    presentation: str = "bins"
     max_rate: float = 100.0
     normalization: str = "scalar"
     percentile: float = 99.9
@@ -296,6 +309,8 @@ class SNNConfig:
             object.__setattr__(self, "readout", Readout(**self.readout))
         if self.input_norm not in ("standardize", "scale"):
             raise ValueError(f"input_norm must be 'standardize' or 'scale', found {self.input_norm!r}")
+        if self.presentation not in PRESENTATIONS:
+            raise ValueError(f"presentation must be one of {PRESENTATIONS}, found {self.presentation!r}")
         if not (math.isfinite(self.max_rate) and self.max_rate > 0):
             raise ValueError(f"max_rate must be > 0 Hz, found {self.max_rate!r}")
         if self.normalization not in ("scalar", "data"):
@@ -318,6 +333,7 @@ class SNNConfig:
             "readout": {"tau": self.readout.tau, "rule": self.readout.rule, "mean_steps": self.readout.mean_steps},
             "input_norm": self.input_norm,
             "input_scale": self.input_scale,
+            "presentation": self.presentation,
             "max_rate": self.max_rate,
             "normalization": self.normalization,
             "percentile": self.percentile,
@@ -594,11 +610,14 @@ def prepare_input(net: Network | SNNConfig, tensor, *, stats=None) -> jax.Array:
     """
     config = net.config if isinstance(net, Network) else net
     x = _check_tensor(config, tensor)
+    if config.input_norm == "standardize":
+        stats = input_stats(config, x) if stats is None else jnp.asarray(stats, jnp.float32).reshape(-1, 2)
+        if stats.shape[0] != x.shape[0]:
+            raise TensorShapeError(f"stats has {stats.shape[0]} rows for {x.shape[0]} tensors")
+    if config.presentation == "cumulative":
+        x = _running_mean(x)
     if config.input_norm == "scale":
         return _scaled(x, float(config.input_scale))
-    stats = input_stats(config, x) if stats is None else jnp.asarray(stats, jnp.float32).reshape(-1, 2)
-    if stats.shape[0] != x.shape[0]:
-        raise TensorShapeError(f"stats has {stats.shape[0]} rows for {x.shape[0]} tensors")
     return _standardised(x, stats)
 
 
@@ -625,6 +644,11 @@ def input_stats(net: Network | SNNConfig, tensor) -> jax.Array:
 def _stats(x):
     total = x.sum(axis=1)
     return jnp.stack([total.mean(axis=(1, 2)), total.std(axis=(1, 2))], axis=1)
+
+
+@jax.jit
+def _running_mean(x):
+    return jnp.cumsum(x, axis=1) / jnp.arange(1, x.shape[1] + 1, dtype=x.dtype)[None, :, None, None]
 
 
 @jax.jit

@@ -135,6 +135,10 @@ def test_options_validated():
         ConvertConfig(neuron="izhikevich")
     with pytest.raises(ValueError, match="pool"):
         ConvertConfig(pool="min")
+    with pytest.raises(ValueError, match="presentation"):
+        ConvertConfig(presentation="reversed")
+    assert convert(nn.Sequential(nn.Conv2d(1, 1, 1)), ConvertConfig(presentation="cumulative")).config.presentation \
+        == "cumulative"
     with pytest.raises(ValueError, match="has no parameters"):
         ConvertConfig(neuron="spiking_rectified_linear", neuron_params=(("tau_rc", 0.02),))
     with pytest.raises(ValueError, match="needs sample"):

@@ -76,6 +76,22 @@ def test_standardised_input_averages_to_the_count_image(small_net):
     np.testing.assert_allclose(x.mean(axis=0), (total - total.mean()) / total.std(), atol=1e-5)
 
 
+def test_cumulative_presentation_ends_with_the_count_image(small_net):
+    tensor = _tensor((2, 3, 6, 7), seed=3)
+    net = small_net.with_config(presentation="cumulative")
+    x = np.asarray(prepare_input(net, tensor))[..., 0]  # (T, N, H, W)
+    total = tensor.sum(axis=1)
+    image = (total - total.mean(axis=(1, 2), keepdims=True)) / total.std(axis=(1, 2), keepdims=True)
+    np.testing.assert_allclose(x[-1], image, atol=1e-5)  # the last bin: what the CNN sees
+    first_two = tensor[:, :2].sum(axis=1) * 3 / 2  # bin 1: the first two bins, at the window's scale
+    np.testing.assert_allclose(x[1], (first_two - total.mean(axis=(1, 2), keepdims=True))
+                               / total.std(axis=(1, 2), keepdims=True), atol=1e-5)
+    scaled = small_net.with_config(presentation="cumulative", input_norm="scale", input_scale=0.5)
+    np.testing.assert_allclose(np.asarray(prepare_input(scaled, tensor))[0, ..., 0], tensor[:, 0] * 0.5)
+    with pytest.raises(ValueError, match="presentation must be one of"):
+        small_net.with_config(presentation="sum")
+
+
 def test_spiking_output_approaches_rate_output():
     # from 8 steps per bin on, the outputs have left their start-up transient (experiments/evreconnet_s
     # writes the whole curve): the spiking readout's error against the rate twin falls with more steps
