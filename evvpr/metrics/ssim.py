@@ -61,6 +61,7 @@ __all__ = [
     "ssim",
     "ssim_jax",
     "ms_ssim",
+    "ms_ssim_jax",
     "ms_ssim_min_size",
     "SSIM",
     "MSSSIM",
@@ -267,6 +268,70 @@ def ssim_jax(x, y, *, data_range: float, win_size: int = 11, sigma: float = 1.5,
     s_xx, s_yy, s_xy = blur(x * x) - mu_xx, blur(y * y) - mu_yy, blur(x * y) - mu_xy
     ssim_map = (2 * mu_xy + c1) / (mu_xx + mu_yy + c1) * (2 * s_xy + c2) / (s_xx + s_yy + c2)
     return ssim_map.mean(axis=(-2, -1))
+
+
+def ms_ssim_jax(x, y, *, data_range: float, win_size: int = 11, sigma: float = 1.5, k1: float = 0.01,
+                k2: float = 0.03, weights: Sequence[float] = WANG_2003_WEIGHTS):
+    """:func:`ms_ssim` for JAX arrays, per plane: differentiable and jittable, for losses.
+
+    The definition of :func:`ms_ssim` (window and banded filters built by the same
+    helpers, 2x2 average pooling with zero padding of odd sides counted in the mean,
+    contrast-structure terms clipped at 0), with JAX arithmetic in the inputs' dtype.
+
+    Parameters
+    ----------
+    x, y
+        JAX arrays of one shape ``(..., H, W)``, both sides at least
+        :func:`ms_ssim_min_size`.
+    data_range, win_size, sigma, k1, k2, weights
+        As for :func:`ms_ssim`.
+
+    Returns
+    -------
+    jax.Array
+        MS-SSIM of every plane, shape ``(...)``.
+    """
+    import jax.numpy as jnp
+
+    _check_options(data_range, win_size, sigma)
+    weights = tuple(float(v) for v in weights)
+    if not weights:
+        raise ValueError("weights must name at least one scale")
+    if x.shape != y.shape:
+        raise ImageShapeError(f"x and y must have the same shape, found {tuple(x.shape)} and {tuple(y.shape)}")
+    need = ms_ssim_min_size(win_size=win_size, scales=len(weights))
+    if x.ndim < 2 or min(x.shape[-2:]) < need:
+        raise ImageShapeError(f"MS-SSIM with {len(weights)} scales and a {win_size}-pixel window needs (..., H, W) "
+                              f"images of at least {need}x{need} pixels, found shape {tuple(x.shape)}")
+    g = _gaussian(win_size, sigma, torch.float64, torch.device("cpu"))
+    c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
+
+    def pool(a):  # torch's avg_pool2d(kernel 2, padding = side % 2), zeros counted
+        ph, pw = a.shape[-2] % 2, a.shape[-1] % 2
+        a = jnp.pad(a, [(0, 0)] * (a.ndim - 2) + [(ph, ph), (pw, pw)])
+        h, w = a.shape[-2] // 2, a.shape[-1] // 2
+        a = a[..., :2 * h, :2 * w].reshape(*a.shape[:-2], h, 2, w, 2)
+        return a.mean(axis=(-3, -1))
+
+    factors = []
+    for level in range(len(weights)):
+        bh, bw = (jnp.asarray(_band(n, g).numpy(), dtype=x.dtype) for n in x.shape[-2:])
+        mu_x, mu_y = bh.T @ x @ bw, bh.T @ y @ bw
+        mu_xx, mu_yy, mu_xy = mu_x * mu_x, mu_y * mu_y, mu_x * mu_y
+        s_xx = bh.T @ (x * x) @ bw - mu_xx
+        s_yy = bh.T @ (y * y) @ bw - mu_yy
+        s_xy = bh.T @ (x * y) @ bw - mu_xy
+        cs_map = (2 * s_xy + c2) / (s_xx + s_yy + c2)
+        if level < len(weights) - 1:
+            factors.append(jnp.maximum(cs_map.mean(axis=(-2, -1)), 0.0))
+            x, y = pool(x), pool(y)
+        else:
+            ssim_map = (2 * mu_xy + c1) / (mu_xx + mu_yy + c1) * cs_map
+            factors.append(jnp.maximum(ssim_map.mean(axis=(-2, -1)), 0.0))
+    out = factors[0] ** weights[0]
+    for f, e in zip(factors[1:], weights[1:]):
+        out = out * f ** e
+    return out
 
 
 def ms_ssim(

@@ -54,6 +54,7 @@ __all__ = [
     "SNN_FORMAT_VERSION",
     "FitConfig",
     "FitResult",
+    "LOSSES",
     "evaluate",
     "fit",
     "load_network",
@@ -65,6 +66,9 @@ __all__ = [
 
 SNN_FORMAT = "evvpr-snn-checkpoint"
 SNN_FORMAT_VERSION = 1
+LOSSES = {"mse": "mean squared error of sigmoid(logit) against the edge map",
+          "bce": "binary cross-entropy of the logit against the edge map"}
+"""The base losses of :class:`FitConfig` and what they are."""
 
 
 # =================================================================== checkpoints
@@ -311,9 +315,16 @@ class FitConfig:
         Frames simulated together in validation.
     remat
         Recompute time steps in the backward pass (memory bounded by one step, slower).
+    loss
+        ``"mse"`` (the paper's): mean squared error of the edge probability
+        ``sigmoid(logit)``; ``"bce"``: binary cross-entropy of the logit, as
+        Ev-ReconNet-C is trained.
     ssim_weight
         Adds ``ssim_weight * (1 - SSIM)`` of the crops' edge probabilities
-        (:func:`evvpr.metrics.ssim.ssim_jax`) to the MSE (0: the paper's MSE alone).
+        (:func:`evvpr.metrics.ssim.ssim_jax`) to the loss (0: none).
+    ms_ssim_weight
+        Adds ``ms_ssim_weight * (1 - MS-SSIM)`` of the crops' edge probabilities
+        (:func:`evvpr.metrics.ssim.ms_ssim_jax`; crops of at least 161 pixels a side).
     """
 
     epochs: int = 30
@@ -329,7 +340,9 @@ class FitConfig:
     val_max: int | None = 8
     val_batch: int = 2
     remat: bool = False
+    loss: str = "mse"
     ssim_weight: float = 0.0
+    ms_ssim_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in ("rate", "surrogate"):
@@ -339,13 +352,21 @@ class FitConfig:
                 raise ValueError(f"{name} must be positive, found {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, found {self.lr}")
-        if not self.ssim_weight >= 0:
-            raise ValueError(f"ssim_weight must be >= 0, found {self.ssim_weight}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, found {self.loss!r}")
+        for name in ("ssim_weight", "ms_ssim_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, found {getattr(self, name)}")
         if self.crop is not None:
             crop = tuple(int(c) for c in self.crop)
             if len(crop) != 2 or min(crop) < 1:
                 raise ValueError(f"crop must be (height, width) with positive sides, or None, found {self.crop!r}")
             object.__setattr__(self, "crop", crop)
+            from evvpr.metrics.ssim import ms_ssim_min_size
+
+            if self.ms_ssim_weight and min(crop) < ms_ssim_min_size():
+                raise ValueError(f"ms_ssim_weight needs crops of at least {ms_ssim_min_size()} pixels a side, "
+                                 f"found {crop}")
         for name in ("steps_per_epoch", "steps_per_bin", "val_max"):
             value = getattr(self, name)
             if value is not None and int(value) < 1:
@@ -354,8 +375,9 @@ class FitConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["crop"] = list(self.crop) if self.crop else None
-        d["loss"] = "mean squared error of sigmoid(logit) against the edge map" + (
-            f" + {self.ssim_weight} (1 - SSIM of the probabilities)" if self.ssim_weight else "")
+        d["loss_description"] = LOSSES[self.loss] + (
+            f" + {self.ssim_weight} (1 - SSIM of the probabilities)" if self.ssim_weight else "") + (
+            f" + {self.ms_ssim_weight} (1 - MS-SSIM of the probabilities)" if self.ms_ssim_weight else "")
         d["optimizer"] = "Adam (optax)"
         return d
 
@@ -393,9 +415,10 @@ class FitResult:
 
 
 def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | None = None, remat: bool = False,
-            ssim_weight: float = 0.0):
-    """MSE of ``sigmoid(logit)`` against ``y`` for prepared inputs ``x`` (T, N, H, W, 1), ``y`` (N, H, W),
-    plus ``ssim_weight * (1 - SSIM)`` of the same probabilities."""
+            loss: str = "mse", ssim_weight: float = 0.0, ms_ssim_weight: float = 0.0):
+    """The :class:`FitConfig` loss for prepared inputs ``x`` (T, N, H, W, 1) and edge maps ``y`` (N, H, W):
+    MSE of ``sigmoid(logit)`` or binary cross-entropy of the logit (``loss``), plus ``ssim_weight * (1 - SSIM)``
+    and ``ms_ssim_weight * (1 - MS-SSIM)`` of the probabilities."""
     from dataclasses import replace
 
     import jax
@@ -405,13 +428,22 @@ def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | 
 
     res = simulate(replace(net, params=params), x, key=key, mode=mode, steps_per_bin=steps_per_bin, remat=remat,
                    prepared=True)
-    p = jax.nn.sigmoid(res.logits[:, 0])
-    loss = jnp.mean((p - y) ** 2)
+    logits = res.logits[:, 0]
+    p = jax.nn.sigmoid(logits)
+    y = y.astype(p.dtype)
+    if loss == "bce":
+        value = jnp.mean(jnp.maximum(logits, 0) - logits * y + jnp.log1p(jnp.exp(-jnp.abs(logits))))
+    else:
+        value = jnp.mean((p - y) ** 2)
     if ssim_weight:
         from evvpr.metrics.ssim import ssim_jax
 
-        loss = loss + ssim_weight * (1.0 - jnp.mean(ssim_jax(p, y.astype(p.dtype), data_range=1.0)))
-    return loss
+        value = value + ssim_weight * (1.0 - jnp.mean(ssim_jax(p, y, data_range=1.0)))
+    if ms_ssim_weight:
+        from evvpr.metrics.ssim import ms_ssim_jax
+
+        value = value + ms_ssim_weight * (1.0 - jnp.mean(ms_ssim_jax(p, y, data_range=1.0)))
+    return value
 
 
 def _crops(inputs, targets, stats, index, crop, flip, rng):
@@ -566,7 +598,8 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
                 xp = prepare_input(net, x, stats=st if net.config.input_norm == "standardize" else None)
                 params, opt_state, loss = train_step(params, opt_state, train_net, xp, y, jax.random.fold_in(key, step_no),
                                                      mode=sim_mode, remat=config.remat, lr=float(config.lr),
-                                                     ssim_weight=float(config.ssim_weight))
+                                                     loss=config.loss, ssim_weight=float(config.ssim_weight),
+                                                     ms_ssim_weight=float(config.ms_ssim_weight))
                 step_no += 1
                 losses.append(float(loss))
                 bar.update(1)
@@ -606,10 +639,10 @@ def _train_step_fn():
     import jax
     import optax
 
-    @functools.partial(jax.jit, static_argnames=("mode", "remat", "lr", "ssim_weight"))
-    def train_step(params, opt_state, net, x, y, key, *, mode, remat, lr, ssim_weight):
-        loss, grads = jax.value_and_grad(loss_fn)(params, net, x, y, key, mode=mode, remat=remat,
-                                                  ssim_weight=ssim_weight)
+    @functools.partial(jax.jit, static_argnames=("mode", "remat", "lr", "loss", "ssim_weight", "ms_ssim_weight"))
+    def train_step(params, opt_state, net, x, y, key, *, mode, remat, lr, loss, ssim_weight, ms_ssim_weight):
+        loss, grads = jax.value_and_grad(loss_fn)(params, net, x, y, key, mode=mode, remat=remat, loss=loss,
+                                                  ssim_weight=ssim_weight, ms_ssim_weight=ms_ssim_weight)
         updates, opt_state = optax.adam(lr).update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 

@@ -8,7 +8,7 @@ import torch
 
 from evvpr.errors import EvvprError
 from evvpr.metrics.ssim import (
-    ImageShapeError, MSSSIM, WANG_2003_WEIGHTS, ms_ssim, ms_ssim_min_size, ssim, ssim_jax,
+    ImageShapeError, MSSSIM, WANG_2003_WEIGHTS, ms_ssim, ms_ssim_jax, ms_ssim_min_size, ssim, ssim_jax,
 )
 
 pytorch_msssim = pytest.importorskip("pytorch_msssim")
@@ -187,6 +187,29 @@ def test_jax_ssim_matches_skimage_and_the_torch_definition(drive_frames):
         ssim_jax(jnp.zeros((8, 20)), jnp.zeros((8, 20)), data_range=1.0)
     with pytest.raises(ImageShapeError, match="same shape"):
         ssim_jax(jnp.zeros((20, 20)), jnp.zeros((20, 21)), data_range=1.0)
+
+
+def test_ms_ssim_jax_is_ms_ssim_and_differentiable(drive_frames):
+    import jax
+    import jax.numpy as jnp
+
+    for shape in ((2, 176, 176), (181, 203)):  # even sides, and odd ones (zero-padded pooling)
+        x, y = _noisy_pair(shape, 6)
+        ours = np.asarray(jax.jit(lambda a, b: ms_ssim_jax(a, b, data_range=1.0))(jnp.asarray(x), jnp.asarray(y)))
+        np.testing.assert_allclose(ours, ms_ssim(x, y, data_range=1.0, reduction="none"), atol=1e-5)
+        peer = [float(pytorch_msssim.ms_ssim(_nchw(a), _nchw(b), data_range=1.0)) for a, b in
+                zip(x.reshape(-1, *shape[-2:]), y.reshape(-1, *shape[-2:]))]
+        np.testing.assert_allclose(ours.reshape(-1), peer, atol=TOL)
+    a, b = (jnp.asarray(f, jnp.float32) for f in drive_frames[:2])
+    assert abs(float(ms_ssim_jax(a, b, data_range=255)) - ms_ssim(drive_frames[0], drive_frames[1],
+                                                                  data_range=255)) < 1e-4
+    xj, yj = jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32)
+    grad = jax.grad(lambda v: ms_ssim_jax(v, yj, data_range=1.0))(xj)
+    assert bool(jnp.all(jnp.isfinite(grad)))
+    assert float(ms_ssim_jax(xj + 1e-2 * grad / jnp.abs(grad).max(), yj, data_range=1.0)) > float(
+        ms_ssim_jax(xj, yj, data_range=1.0))
+    with pytest.raises(ImageShapeError, match="at least 161x161"):
+        ms_ssim_jax(jnp.zeros((160, 200)), jnp.zeros((160, 200)), data_range=1.0)
 
 
 def test_default_weights_and_min_size():

@@ -68,7 +68,7 @@ def test_ssim_term_and_the_start_as_a_candidate(net, tmp_path):
     plain = fit(net, x, y, replace(FIT, epochs=1))
     mixed = fit(net, x, y, replace(FIT, epochs=1, ssim_weight=0.5))
     assert mixed.history[0]["train_loss"] > plain.history[0]["train_loss"]  # the added term is positive
-    assert replace(FIT, ssim_weight=0.5).to_dict()["loss"].endswith("+ 0.5 (1 - SSIM of the probabilities)")
+    assert replace(FIT, ssim_weight=0.5).to_dict()["loss_description"].endswith("+ 0.5 (1 - SSIM of the probabilities)")
     with pytest.raises(ValueError, match="ssim_weight"):
         FitConfig(ssim_weight=-1.0)
     # a destructive learning rate: no epoch beats the starting network, which is kept as the best
@@ -78,6 +78,33 @@ def test_ssim_term_and_the_start_as_a_candidate(net, tmp_path):
     assert all(h["val_score"] < res.start_score for h in res.history)
     for name in net.params:
         np.testing.assert_array_equal(np.asarray(res.best.params[name]["weight"]), np.asarray(net.params[name]["weight"]))
+
+
+def test_losses_against_torch(net):
+    import jax
+
+    from evvpr.metrics.ssim import ms_ssim
+    from evvpr.snn.network import prepare_input, simulate
+    from evvpr.snn.train import loss_fn
+
+    x, y = _data(n=2, hw=(164, 170), seed=4)
+    xp, y = prepare_input(net, x), y.astype(np.float32)
+    key = jax.random.key(0)
+    logits = torch.from_numpy(np.array(simulate(net, xp, key=key, mode="rate", prepared=True).logits[:, 0]))
+    target = torch.from_numpy(y)
+    p = torch.sigmoid(logits).double()
+    bce = float(torch.nn.functional.binary_cross_entropy_with_logits(logits, target))
+    mssim = float(ms_ssim(p, target.double(), data_range=1.0))
+    value = float(loss_fn(net.params, net, xp, y, key, loss="bce", ms_ssim_weight=0.5))
+    assert value == pytest.approx(bce + 0.5 * (1 - mssim), abs=1e-5)
+    mse = float(torch.mean((p - target) ** 2))
+    assert float(loss_fn(net.params, net, xp, y, key)) == pytest.approx(mse, abs=1e-6)
+    res = fit(net, x, y, replace(FIT, epochs=1, crop=(161, 161), loss="bce", ms_ssim_weight=1.0))
+    assert np.isfinite(res.history[0]["train_loss"])
+    with pytest.raises(ValueError, match="loss must be one of"):
+        FitConfig(loss="l1")
+    with pytest.raises(ValueError, match="at least 161 pixels"):
+        FitConfig(ms_ssim_weight=1.0, crop=(64, 64))
 
 
 def test_wrong_bins_raise(net):
@@ -90,6 +117,8 @@ def test_bad_checkpoints(net, tmp_path):
     path = save_network(tmp_path / "snn", net)
     loaded, _ = load_network(path, expect=net)
     assert loaded.program == net.program and loaded.config == net.config
+    cumulative = net.with_config(presentation="cumulative", dt=0.02, steps_per_bin=1)
+    assert load_network(save_network(tmp_path / "cum", cumulative))[0].config == cumulative.config
     # another architecture
     other = convert(build_unet(UNetConfig(widths=(4,)), seed=0), ConvertConfig(bins=2))
     with pytest.raises(CheckpointError, match="another architecture"):
