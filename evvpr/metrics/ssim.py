@@ -328,9 +328,10 @@ def ms_ssim_jax(x, y, *, data_range: float, win_size: int = 11, sigma: float = 1
         else:
             ssim_map = (2 * mu_xy + c1) / (mu_xx + mu_yy + c1) * cs_map
             factors.append(jnp.maximum(ssim_map.mean(axis=(-2, -1)), 0.0))
-    out = factors[0] ** weights[0]
-    for f, e in zip(factors[1:], weights[1:]):
-        out = out * f ** e
+    out = 1.0
+    for f, e in zip(factors, weights):  # 0 ** e without an infinite gradient at 0
+        safe = jnp.where(f > 0, f, 1.0)
+        out = out * jnp.where(f > 0, safe ** e, 0.0)
     return out
 
 

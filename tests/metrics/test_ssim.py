@@ -208,6 +208,9 @@ def test_ms_ssim_jax_is_ms_ssim_and_differentiable(drive_frames):
     assert bool(jnp.all(jnp.isfinite(grad)))
     assert float(ms_ssim_jax(xj + 1e-2 * grad / jnp.abs(grad).max(), yj, data_range=1.0)) > float(
         ms_ssim_jax(xj, yj, data_range=1.0))
+    # an anti-correlated pair clips its contrast terms at 0: the score is 0 and the gradient stays finite
+    assert float(ms_ssim_jax(xj, 1 - xj, data_range=1.0)) == 0.0
+    assert bool(jnp.all(jnp.isfinite(jax.grad(lambda v: ms_ssim_jax(v, 1 - xj, data_range=1.0))(xj))))
     with pytest.raises(ImageShapeError, match="at least 161x161"):
         ms_ssim_jax(jnp.zeros((160, 200)), jnp.zeros((160, 200)), data_range=1.0)
 
