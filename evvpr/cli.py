@@ -465,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", default="tiny", help="synthetic world size (default tiny)")
     p.add_argument("--conditions", metavar="A,B,...", help="traverse conditions (default: all six)")
     p.add_argument("--steps-per-bin", type=int, metavar="K",
-                   help="evreconnet-s simulation steps per bin (default its own 10; 1 is 10x faster)")
+                   help="evreconnet-s simulation steps per bin (default: its own, 1 step of 20 ms)")
     p.add_argument("--no-rerun", action="store_true", help="do not write OUTDIR/demo.rrd")
     return parser
 

@@ -187,12 +187,12 @@ def snn_method(steps_per_bin: int | None) -> str:
     :func:`~evvpr.vpr.evaluate.evaluate` loads reconstructors by name without options, so
     the shipped weights at ``steps_per_bin = k``
     (:func:`evvpr.snn.reconstruct.load_snn_reconstructor`) are registered as the plug-in
-    entry ``evreconnet-s-<k>step`` (``k`` None: the network's own 10 steps)."""
+    entry ``evreconnet-s-<k>step``, or ``evreconnet-s-memo`` at the network's own steps (None)."""
     from evvpr.edges.registry import RECONSTRUCTORS, ReconstructorSpec
     from evvpr.snn.reconstruct import load_snn_reconstructor
 
-    k = 10 if steps_per_bin is None else int(steps_per_bin)
-    name = f"evreconnet-s-{k}step"
+    name = "evreconnet-s-memo" if steps_per_bin is None else f"evreconnet-s-{int(steps_per_bin)}step"
+    what = "its own steps" if steps_per_bin is None else f"{int(steps_per_bin)} step(s)"
     if name not in RECONSTRUCTORS:
         instance: list[Memoised] = []
 
@@ -203,7 +203,7 @@ def snn_method(steps_per_bin: int | None) -> str:
             return instance[0]
 
         RECONSTRUCTORS.register(ReconstructorSpec(
-            name, f"Ev-ReconNet-S simulated at {k} step(s) per 10 ms bin (memoised)", "event_tensor", load,
+            name, f"Ev-ReconNet-S simulated at {what} per bin (memoised)", "event_tensor", load,
             "evvpr/edges/weights/evreconnet_s"))
     return name
 
