@@ -98,15 +98,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=HERE / "config.toml")
     parser.add_argument("--ship", action="store_true", help="write the best SNN to evvpr/edges/weights/evreconnet_s")
-    parser.add_argument("--epochs", type=int, default=None, help="override [train] epochs")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                         help="change one config value (a TOML value), e.g. train.lr=1e-3; repeatable")
     parser.add_argument("--tag", default="", help="suffix of results.json / curve.csv (e.g. _epochs10)")
     args = parser.parse_args()
     started = time.perf_counter()
     cfg = tomllib.loads(args.config.read_text())
-    if args.epochs is not None:
-        cfg["train"]["epochs"] = args.epochs
     for item in args.set:
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
@@ -154,8 +151,8 @@ def main() -> None:
 
     # ------------------------------------------------------------- conversion
     convert_cfg = ConvertConfig(neuron=c["neuron"], synapse_tau=c["synapse_tau"], max_rate=c["max_rate"],
-                                steps_per_bin=c["steps_per_bin"], bins=d["bins"], pool=c["pool"],
-                                readout=Readout(0.010, "mean"))
+                                steps_per_bin=c["steps_per_bin"], dt=c.get("dt", 0.001), bins=d["bins"], pool=c["pool"],
+                                presentation=c.get("presentation", "bins"), readout=Readout(0.010, "mean"))
     net0 = convert(cnn, convert_cfg)
     with torch.no_grad():
         ref = cnn(torch.from_numpy(test_img.inputs[:1])).numpy()
@@ -168,15 +165,18 @@ def main() -> None:
     results_ms = {"evreconnet-c (event image)": c_scores}
     s0 = evaluate(net0, test.inputs, test.targets)
     results_ms["evreconnet-s converted, not retrained"] = s0
+    results_ms["evreconnet-s converted, rate twin"] = evaluate(net0, test.inputs, test.targets, mode="rate")
     timings["score_c_and_s0_s"] = time.perf_counter() - t0
-    print(f"MS-SSIM C {c_scores['score']:.4f}  S converted {s0['score']:.4f}", flush=True)
+    print(f"MS-SSIM C {c_scores['score']:.4f}  S converted {s0['score']:.4f}  its rate twin "
+          f"{results_ms['evreconnet-s converted, rate twin']['score']:.4f}", flush=True)
 
     trained = {}
     for mode in t["modes"]:
         t0 = time.perf_counter()
         fit_cfg = FitConfig(epochs=t["epochs"], lr=t["lr"], batch_size=t["batch_size"], crop=tuple(t["crop"]),
                             mode=mode, steps_per_bin=t["steps_per_bin"], seed=t["seed"],
-                            ssim_weight=t.get("ssim_weight", 0.0),
+                            loss=t.get("loss", "mse"), ssim_weight=t.get("ssim_weight", 0.0),
+                            ms_ssim_weight=t.get("ms_ssim_weight", 0.0), steps_per_epoch=t.get("steps_per_epoch"),
                             val_max=t.get("val_max") if val is not None else None)
         res = fit(net0, train.inputs, train.targets, fit_cfg, progress=False,
                   val_inputs=None if val is None else val.inputs, val_targets=None if val is None else val.targets)
@@ -215,7 +215,8 @@ def main() -> None:
             rms = float(np.sqrt(np.mean((np.asarray(spk) - np.asarray(rate)) ** 2)))
             scale = float(np.sqrt(np.mean(np.asarray(rate) ** 2)))
             pdiff = float(np.mean(np.abs(np.asarray(jax.nn.sigmoid(spk)) - np.asarray(jax.nn.sigmoid(rate)))))
-            curve.append({"steps_per_bin": k, "steps": k * d["bins"], "max_rate_hz": float(max_rate),
+            curve.append({"steps_per_bin": k, "steps": k * d["bins"], "dt_s": scaled.config.dt,
+                          "max_rate_hz": float(max_rate),
                           "rms_logit_error": rms, "relative_rms_error": rms / scale,
                           "mean_abs_probability_error": pdiff})
             print(f"curve k={k} max_rate={max_rate}: rms {rms:.4f} (relative {rms / scale:.3f})", flush=True)
@@ -266,7 +267,6 @@ def main() -> None:
     s_ms = results_ms[f"evreconnet-s retrained ({best_mode})"]["score"]
     results = {
         "command": "uv run python experiments/evreconnet_s/run.py" + (" --ship" if args.ship else "")
-                   + (f" --epochs {args.epochs}" if args.epochs is not None else "")
                    + (f" --config {os.path.relpath(args.config, ROOT)}" if args.config != HERE / "config.toml" else "")
                    + "".join(f" --set {item}" for item in args.set)
                    + (f" --tag {args.tag}" if args.tag else ""),
