@@ -45,9 +45,9 @@ class SNNReconstructor:
     mode
         ``"spiking"`` (default) or ``"rate"`` (the rate twin).
     steps_per_bin
-        Simulation steps per input bin (None: the network's own, 10 steps of 1 ms);
-        the bin duration is kept (:meth:`~evvpr.snn.network.Network.with_steps_per_bin`),
-        so 1 step per bin is 10x cheaper and coarser.
+        Simulation steps per input bin (None: the network's own; the shipped
+        ``evreconnet-s`` takes one 20 ms step per bin); the bin duration is kept
+        (:meth:`~evvpr.snn.network.Network.with_steps_per_bin`), so cost grows with the steps.
     metadata
         The checkpoint's JSON document.
     """
