@@ -248,7 +248,6 @@ def ssim_jax(x, y, *, data_range: float, win_size: int = 11, sigma: float = 1.5,
     jax.Array
         Mean SSIM of every plane, shape ``(...)``.
     """
-    import jax.numpy as jnp
 
     _check_options(data_range, win_size, sigma)
     if x.shape != y.shape:
@@ -257,17 +256,24 @@ def ssim_jax(x, y, *, data_range: float, win_size: int = 11, sigma: float = 1.5,
         raise ImageShapeError(f"SSIM needs (..., H, W) images of at least {win_size}x{win_size} pixels, "
                               f"found shape {tuple(x.shape)}")
     g = _gaussian(win_size, sigma, torch.float64, torch.device("cpu"))
+    return _ssim_cs_jax(x, y, g, (k1 * data_range) ** 2, (k2 * data_range) ** 2)[0]
+
+
+def _ssim_cs_jax(x, y, g: torch.Tensor, c1: float, c2: float):
+    """:func:`_ssim_cs` in JAX, per plane of ``(..., H, W)``: mean SSIM and mean contrast-structure term."""
+    import jax.numpy as jnp
+
     bh, bw = (jnp.asarray(_band(n, g).numpy(), dtype=x.dtype) for n in x.shape[-2:])
 
     def blur(a):
         return bh.T @ a @ bw
 
-    c1, c2 = (k1 * data_range) ** 2, (k2 * data_range) ** 2
     mu_x, mu_y = blur(x), blur(y)
     mu_xx, mu_yy, mu_xy = mu_x * mu_x, mu_y * mu_y, mu_x * mu_y
     s_xx, s_yy, s_xy = blur(x * x) - mu_xx, blur(y * y) - mu_yy, blur(x * y) - mu_xy
-    ssim_map = (2 * mu_xy + c1) / (mu_xx + mu_yy + c1) * (2 * s_xy + c2) / (s_xx + s_yy + c2)
-    return ssim_map.mean(axis=(-2, -1))
+    cs_map = (2 * s_xy + c2) / (s_xx + s_yy + c2)
+    ssim_map = (2 * mu_xy + c1) / (mu_xx + mu_yy + c1) * cs_map
+    return ssim_map.mean(axis=(-2, -1)), cs_map.mean(axis=(-2, -1))
 
 
 def ms_ssim_jax(x, y, *, data_range: float, win_size: int = 11, sigma: float = 1.5, k1: float = 0.01,
@@ -315,19 +321,11 @@ def ms_ssim_jax(x, y, *, data_range: float, win_size: int = 11, sigma: float = 1
 
     factors = []
     for level in range(len(weights)):
-        bh, bw = (jnp.asarray(_band(n, g).numpy(), dtype=x.dtype) for n in x.shape[-2:])
-        mu_x, mu_y = bh.T @ x @ bw, bh.T @ y @ bw
-        mu_xx, mu_yy, mu_xy = mu_x * mu_x, mu_y * mu_y, mu_x * mu_y
-        s_xx = bh.T @ (x * x) @ bw - mu_xx
-        s_yy = bh.T @ (y * y) @ bw - mu_yy
-        s_xy = bh.T @ (x * y) @ bw - mu_xy
-        cs_map = (2 * s_xy + c2) / (s_xx + s_yy + c2)
+        value, cs = _ssim_cs_jax(x, y, g, c1, c2)
         if level < len(weights) - 1:
-            factors.append(jnp.maximum(cs_map.mean(axis=(-2, -1)), 0.0))
+            factors.append(jnp.maximum(cs, 0.0))
             x, y = pool(x), pool(y)
-        else:
-            ssim_map = (2 * mu_xy + c1) / (mu_xx + mu_yy + c1) * cs_map
-            factors.append(jnp.maximum(ssim_map.mean(axis=(-2, -1)), 0.0))
+    factors.append(jnp.maximum(value, 0.0))
     out = 1.0
     for f, e in zip(factors, weights):  # 0 ** e without an infinite gradient at 0
         safe = jnp.where(f > 0, f, 1.0)

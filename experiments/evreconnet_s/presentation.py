@@ -17,9 +17,8 @@ import json
 import time
 import tomllib
 
-import numpy as np
 
-from run import HERE, ROOT, recordings, world  # noqa: E402  (the experiment's helpers)
+from run import HERE, ROOT, places, recordings, world  # the experiment's helpers
 
 #: (presentation, bin duration s, steps per bin): the grid, the shipped setting among it.
 GRID = (
@@ -32,15 +31,6 @@ GRID = (
     ("cumulative", 0.030, 3),
     ("cumulative", 0.050, 1),
 )
-
-
-def places(pairs, per_traverse: int):
-    """Indices of ``per_traverse`` places spread over each traverse of ``pairs``."""
-    out = []
-    for i in range(len(pairs.files)):
-        idx = np.flatnonzero(pairs.file_index == i)
-        out.append(idx[np.unique(np.round(np.linspace(0, len(idx) - 1, per_traverse)).astype(int))])
-    return np.concatenate(out)
 
 
 def main() -> None:

@@ -87,6 +87,15 @@ def load_cnn(path: Path, train_files: list[Path], work: Path):
                           "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch}
 
 
+def places(pairs, per_traverse: int) -> np.ndarray:
+    """Indices of ``per_traverse`` places spread evenly over each traverse of ``pairs``."""
+    out = []
+    for i in range(len(pairs.files)):
+        idx = np.flatnonzero(pairs.file_index == i)
+        out.append(idx[np.unique(np.round(np.linspace(0, len(idx) - 1, per_traverse)).astype(int))])
+    return np.concatenate(out)
+
+
 def per_condition(scores, file_index, files) -> dict[str, float]:
     out: dict[str, list[float]] = {}
     for s, i in zip(scores, file_index.tolist()):
@@ -137,9 +146,7 @@ def main() -> None:
     tensor_cfg = PairsConfig(target="edges", input_kind="event_tensor", dt_us=d["dt_us"], bins=d["bins"])
     train = build_pairs(train_files, tensor_cfg)
     test_all = build_pairs(test_files, tensor_cfg)
-    pick = np.concatenate([np.flatnonzero(test_all.file_index == i)[
-        np.unique(np.round(np.linspace(0, np.sum(test_all.file_index == i) - 1, d["test_places"])).astype(int))]
-        for i in range(len(test_files))])
+    pick = places(test_all, d["test_places"])
     test = test_all.subset(pick)
     val = build_pairs(recordings(world(d["val_seed"], roots)), tensor_cfg) if "val_seed" in d else None
     test_img = build_pairs(test_files, replace(tensor_cfg, input_kind="event_image")).subset(pick)
