@@ -451,6 +451,12 @@ def _conv(x, w, b, op: Conv):
 
 
 def _conv_transpose(x, w, b, op: ConvTranspose):
+    if _tiles(w.shape[:2], op):
+        # kernel == stride, no padding: each input pixel writes its own k x k tile, one
+        # matmul instead of a convolution over the stride-dilated input (mostly zeros)
+        (kh, kw), (n, h, width, _) = w.shape[:2], x.shape
+        y = jnp.einsum("nijc,abco->niajbo", x, w[::-1, ::-1].astype(x.dtype))
+        return y.reshape(n, h * kh, width * kw, w.shape[-1]) + b.astype(x.dtype)
     lo, hi = [], []
     for k, s, p, q, d in zip(w.shape[:2], op.stride, op.padding, op.output_padding, op.dilation):
         lo.append(d * (k - 1) - p)
@@ -464,8 +470,23 @@ def _conv_transpose(x, w, b, op: ConvTranspose):
     return y[:, rows, cols, :] + b.astype(x.dtype)
 
 
+def _tiles(kernel, op) -> bool:
+    """Whether ``op`` cuts its input (or output) into disjoint ``kernel`` tiles exactly."""
+    return (tuple(kernel) == tuple(op.stride) and not any(op.padding) and not any(getattr(op, "output_padding", ()))
+            and all(d == 1 for d in getattr(op, "dilation", (1, 1))) and getattr(op, "groups", 1) == 1)
+
+
 def _pool(x, op: Pool, mode: str | None = None):
     mode = op.mode if mode is None else mode
+    (kh, kw), (n, h, w, c) = op.kernel, x.shape
+    if _tiles(op.kernel, op) and h % kh == 0 and w % kw == 0:
+        # disjoint windows: a reshape and a reduction (the same values as reduce_window;
+        # a maximum's gradient is shared among tied inputs instead of going to one)
+        tiles = x.reshape(n, h // kh, kh, w // kw, kw, c)
+        if mode == "max":
+            return tiles.max(axis=(2, 4))
+        total = tiles.sum(axis=(2, 4))
+        return total if mode == "sum" else total / (kh * kw)
     window = (1, *op.kernel, 1)
     strides = (1, *op.stride, 1)
     pads = ((0, 0), *((p, p) for p in op.padding), (0, 0))
@@ -851,7 +872,7 @@ class SimResult(NamedTuple):
 
 def simulate(net: Network, tensor, *, key: jax.Array | None = None, mode: str = "spiking", count: bool = False,
              steps_per_bin: int | None = None, record_steps: bool = False, remat: bool = False,
-             prepared: bool = False) -> SimResult:
+             prepared: bool = False, unroll: bool = False) -> SimResult:
     """Present event tensors to the network over time (see the module notes).
 
     Parameters
@@ -873,6 +894,10 @@ def simulate(net: Network, tensor, *, key: jax.Array | None = None, mode: str = 
         Also return the readout at every step.
     remat
         Recompute steps in the backward pass (training memory).
+    prepared
+        ``tensor`` is already :func:`prepare_input`'s output ``(T, N, H, W, 1)``.
+    unroll
+        Straight-line time loop (:func:`evvpr.snn.run.run`): faster gradients on CPU.
 
     Returns
     -------
@@ -889,7 +914,7 @@ def simulate(net: Network, tensor, *, key: jax.Array | None = None, mode: str = 
     state = init_state(net, x.shape[1:4], key=key, mode=mode)
     res = run(cell, x, state, (net.params, net.scales), steps_per_bin=k, readout=net.config.readout,
               dt=net.config.dt, select=_select if count else _identity, count=_count if count else None,
-              record_steps=record_steps)
+              record_steps=record_steps, unroll=unroll)
     outputs = jnp.transpose(res.outputs, (0, 1, 4, 2, 3))
     trace = None if res.trace is None else jnp.transpose(res.trace, (0, 1, 2, 5, 3, 4))
     return SimResult(outputs[-1], outputs, res.counts, res.steps, trace)

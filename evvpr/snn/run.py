@@ -1,4 +1,4 @@
-"""The time loop: a one-step cell scanned over time with ``jax.lax.scan``.
+"""The time loop: a one-step cell scanned over time with ``jax.lax.scan`` (or unrolled).
 
 A *cell* is a pure function ``cell(x, state, params) -> (output, state)`` that
 advances a network (or one population) by one time step of ``dt`` seconds; it uses
@@ -104,10 +104,11 @@ def _no_count(output, state, params):
 
 @functools.partial(
     jax.jit,
-    static_argnames=("cell", "steps_per_bin", "readout", "dt", "select", "count", "record_steps"),
+    static_argnames=("cell", "steps_per_bin", "readout", "dt", "select", "count", "record_steps", "unroll"),
 )
 def _run(cell, inputs, state, params, syn_state, *, steps_per_bin, readout, dt, select, count,
-         record_steps):
+         record_steps, unroll):
+    scan = _unrolled_scan if unroll else jax.lax.scan
     syn_params = LowpassParams(readout.tau)
     first_mean = steps_per_bin - (readout.mean_steps or steps_per_bin)
     counts0 = jax.tree.map(
@@ -128,7 +129,7 @@ def _run(cell, inputs, state, params, syn_state, *, steps_per_bin, readout, dt, 
     def present(carry, x):
         state, syn_state, counts = carry
         acc = jnp.zeros_like(syn_state.y)
-        (state, syn_state, counts, acc), ys = jax.lax.scan(
+        (state, syn_state, counts, acc), ys = scan(
             lambda c, i: step(c, i, x), (state, syn_state, counts, acc), jnp.arange(steps_per_bin)
         )
         if readout.rule == "mean":
@@ -137,10 +138,19 @@ def _run(cell, inputs, state, params, syn_state, *, steps_per_bin, readout, dt, 
             value = syn_state.y
         return (state, syn_state, counts), (value, ys)
 
-    (state, syn_state, counts), (outputs, trace) = jax.lax.scan(
+    (state, syn_state, counts), (outputs, trace) = scan(
         present, (state, syn_state, counts0), inputs
     )
     return outputs, trace, counts, state, syn_state
+
+
+def _unrolled_scan(f, init, xs):
+    """``jax.lax.scan(f, init, xs)`` as straight-line code (one copy of ``f`` per element)."""
+    carry, ys = init, []
+    for i in range(jax.tree.leaves(xs)[0].shape[0]):
+        carry, y = f(carry, jax.tree.map(lambda a: a[i], xs))
+        ys.append(y)
+    return carry, jax.tree.map(lambda *a: jnp.stack(a), *ys)
 
 
 def run(
@@ -156,6 +166,7 @@ def run(
     count: Callable[[Any, Any, Any], Any] | None = None,
     record_steps: bool = False,
     synapse_state: LowpassState | None = None,
+    unroll: bool = False,
 ) -> RunResult:
     """Present ``inputs`` bin by bin to ``cell`` and read the filtered output (jitted).
 
@@ -185,6 +196,12 @@ def run(
         Also return the synapse output at every step.
     synapse_state
         Initial output synapse state; zeros by default.
+    unroll
+        Trace every step as straight-line code instead of a ``lax.scan`` (same
+        result). XLA on CPU differentiates a network unrolled over its steps several
+        times faster than the scan of it (about 7x for the edge U-Net), at the cost
+        of compiling one copy of the cell per step: for training on short
+        presentations.
 
     Returns
     -------
@@ -215,7 +232,7 @@ def run(
         synapse_state = lowpass_init(shape.shape, dtype=shape.dtype)
     outputs, trace, counts, state, syn_state = _run(
         cell, inputs, state, params, synapse_state, steps_per_bin=steps_per_bin, readout=readout,
-        dt=float(dt), select=select, count=count or _no_count, record_steps=record_steps,
+        dt=float(dt), select=select, count=count or _no_count, record_steps=record_steps, unroll=bool(unroll),
     )
     return RunResult(outputs, trace, counts, state, syn_state, n_bins.pop() * steps_per_bin)
 

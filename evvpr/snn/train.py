@@ -315,6 +315,11 @@ class FitConfig:
         Frames simulated together in validation.
     remat
         Recompute time steps in the backward pass (memory bounded by one step, slower).
+    unroll
+        Differentiate a straight-line time loop instead of a ``lax.scan`` (the same
+        loss and gradients): about 7x faster steps on CPU for the shipped network's 10
+        steps, compiling one copy of the network per step (turn off for long
+        presentations).
     loss
         ``"mse"`` (the paper's): mean squared error of the edge probability
         ``sigmoid(logit)``; ``"bce"``: binary cross-entropy of the logit, as
@@ -340,6 +345,7 @@ class FitConfig:
     val_max: int | None = 8
     val_batch: int = 2
     remat: bool = False
+    unroll: bool = True
     loss: str = "mse"
     ssim_weight: float = 0.0
     ms_ssim_weight: float = 0.0
@@ -415,7 +421,7 @@ class FitResult:
 
 
 def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | None = None, remat: bool = False,
-            loss: str = "mse", ssim_weight: float = 0.0, ms_ssim_weight: float = 0.0):
+            loss: str = "mse", ssim_weight: float = 0.0, ms_ssim_weight: float = 0.0, unroll: bool = False):
     """The :class:`FitConfig` loss for prepared inputs ``x`` (T, N, H, W, 1) and edge maps ``y`` (N, H, W):
     MSE of ``sigmoid(logit)`` or binary cross-entropy of the logit (``loss``), plus ``ssim_weight * (1 - SSIM)``
     and ``ms_ssim_weight * (1 - MS-SSIM)`` of the probabilities."""
@@ -427,7 +433,7 @@ def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | 
     from evvpr.snn.network import simulate
 
     res = simulate(replace(net, params=params), x, key=key, mode=mode, steps_per_bin=steps_per_bin, remat=remat,
-                   prepared=True)
+                   prepared=True, unroll=unroll)
     logits = res.logits[:, 0]
     p = jax.nn.sigmoid(logits)
     y = y.astype(p.dtype)
@@ -599,7 +605,8 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
                 params, opt_state, loss = train_step(params, opt_state, train_net, xp, y, jax.random.fold_in(key, step_no),
                                                      mode=sim_mode, remat=config.remat, lr=float(config.lr),
                                                      loss=config.loss, ssim_weight=float(config.ssim_weight),
-                                                     ms_ssim_weight=float(config.ms_ssim_weight))
+                                                     ms_ssim_weight=float(config.ms_ssim_weight),
+                                                     unroll=bool(config.unroll))
                 step_no += 1
                 losses.append(float(loss))
                 bar.update(1)
@@ -639,10 +646,13 @@ def _train_step_fn():
     import jax
     import optax
 
-    @functools.partial(jax.jit, static_argnames=("mode", "remat", "lr", "loss", "ssim_weight", "ms_ssim_weight"))
-    def train_step(params, opt_state, net, x, y, key, *, mode, remat, lr, loss, ssim_weight, ms_ssim_weight):
+    @functools.partial(jax.jit, static_argnames=("mode", "remat", "lr", "loss", "ssim_weight", "ms_ssim_weight",
+                                                 "unroll"))
+    def train_step(params, opt_state, net, x, y, key, *, mode, remat, lr, loss, ssim_weight, ms_ssim_weight,
+                   unroll):
         loss, grads = jax.value_and_grad(loss_fn)(params, net, x, y, key, mode=mode, remat=remat, loss=loss,
-                                                  ssim_weight=ssim_weight, ms_ssim_weight=ms_ssim_weight)
+                                                  ssim_weight=ssim_weight, ms_ssim_weight=ms_ssim_weight,
+                                                  unroll=unroll)
         updates, opt_state = optax.adam(lr).update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 

@@ -71,6 +71,16 @@ def test_pooling_relu_dropout_sequential():
     np.testing.assert_allclose(out, _torch(model.eval(), x), rtol=0, atol=1e-5)
 
 
+@pytest.mark.parametrize("pool", [nn.MaxPool2d(2), nn.AvgPool2d(2), nn.MaxPool2d((2, 3))], ids=["max2", "avg2", "max2x3"])
+@pytest.mark.parametrize("size", [(12, 18), (11, 13)], ids=["tiles", "remainder"])
+def test_pooling_disjoint_windows(pool, size):
+    """Disjoint windows take the reshape path, sizes with a remainder the general one."""
+    model = nn.Sequential(nn.Conv2d(1, 3, 3, padding=1), nn.ReLU(), pool, nn.Conv2d(3, 2, 1))
+    torch.manual_seed(3)
+    x = _images((2, 1, *size), seed=4)
+    np.testing.assert_allclose(np.asarray(rate_forward(convert(model.eval()), x)), _torch(model, x), rtol=0, atol=1e-5)
+
+
 def test_max_pool_as_average_pool():
     model = build_unet(UNetConfig(widths=(4, 8)), seed=5).eval()
     twin = build_unet(UNetConfig(widths=(4, 8)), seed=5).eval()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import nengo
@@ -153,3 +155,37 @@ def test_load_reconstructor_routes_snn_checkpoints_by_path():
     assert SNN_FORMAT == "evvpr-snn-checkpoint"  # the name evvpr.edges.registry routes on
     assert isinstance(load_reconstructor(path), SNNReconstructor)
     assert not isinstance(load_reconstructor(SHIPPED_WEIGHTS), SNNReconstructor)
+
+
+def test_rate_gradients_equal_torch():
+    """Gradients through the U-Net's convolutions, max pooling and 2x2 transposed
+    convolutions (the reshape paths) equal torch's autograd."""
+    model = build_unet(UNetConfig(widths=(4, 8)), seed=2).eval()
+    net = convert(model)
+    x = np.random.default_rng(5).normal(size=(2, 1, 16, 20)).astype(np.float32)
+    xt = torch.from_numpy(x)
+    (model(xt) ** 2).mean().backward()
+
+    def loss(params):
+        return jnp.mean(rate_forward(dataclasses.replace(net, params=params), x) ** 2)
+
+    grads = jax.grad(loss)(net.params)
+    for name in ("encoder.0.conv", "encoder.1.conv", "decoder.0.up", "decoder.1.up", "head.2"):
+        ref = dict(model.named_parameters())[f"{name}.bias"].grad.numpy()
+        np.testing.assert_allclose(np.asarray(grads[name]["bias"]), ref, rtol=1e-4, atol=1e-6)
+
+
+def test_unrolled_time_loop_equals_the_scan(small_net):
+    tensor = _tensor((2, 3, 10, 12), seed=6)
+    key = jax.random.key(2)
+    runs = [simulate(small_net, tensor, key=key, count=True, record_steps=True, unroll=u) for u in (False, True)]
+    for a, b in zip(jax.tree.leaves(runs[0]), jax.tree.leaves(runs[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+    def loss(params, unroll):
+        net = dataclasses.replace(small_net, params=params)
+        return jnp.mean(simulate(net, tensor, key=key, mode="surrogate", unroll=unroll).logits ** 2)
+
+    grads = [jax.grad(loss)(small_net.params, u) for u in (False, True)]
+    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
