@@ -51,7 +51,8 @@ def main() -> None:
     tensor_cfg = PairsConfig(target="edges", input_kind="event_tensor", dt_us=d["dt_us"], bins=d["bins"])
     image_cfg = PairsConfig(target="edges", input_kind="event_image", dt_us=d["dt_us"])
     sets = {}
-    for name, seed, per in (("validation", d["val_seed"], 3), ("held_out", d["test_seed"], d["test_places"])):
+    # 3 and 2 places per traverse keep the grid of presentations (presentation.json) affordable
+    for name, seed, per in (("validation", d["val_seed"], 3), ("held_out", d["test_seed"], 2)):
         files = recordings(world(seed, roots))
         tensors = build_pairs(files, tensor_cfg)
         pick = places(tensors, per)

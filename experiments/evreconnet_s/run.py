@@ -9,7 +9,7 @@ Straight line, with ``config.toml`` beside this file:
 3. conversion (:func:`converters.convert`) and the rate-network parity against torch;
 4. retraining on event tensors of the training world in each mode of
    ``[train] modes`` (:func:`evvpr.snn.train.fit`), starting from the CNN's weights;
-5. MS-SSIM on the held-out world (``test_places`` places of each of its traverses):
+5. MS-SSIM on the held-out world (``test_places`` places of each of its traverses; S - C per pair):
    evreconnet-c on the event image, the converted-but-not-retrained SNN, and every
    retrained SNN, all spiking on the event tensor (Tables IV and V);
 6. the error of the spiking readout against its rate twin as steps per bin grow
@@ -272,6 +272,12 @@ def main() -> None:
         save_network(ROOT / "evvpr" / "edges" / "weights" / "evreconnet_s", best, config=checkpoint_doc)
     c_ms = results_ms["evreconnet-c (event image)"]["score"]
     s_ms = results_ms[f"evreconnet-s retrained ({best_mode})"]["score"]
+    diff = (np.asarray(results_ms[f"evreconnet-s retrained ({best_mode})"]["per_pair"])
+            - np.asarray(results_ms["evreconnet-c (event image)"]["per_pair"]))
+    paired = {"mean": float(diff.mean()), "standard_error": float(diff.std(ddof=1) / np.sqrt(diff.size)),
+              "pairs_s_above_c": int((diff > 0).sum()), "pairs": int(diff.size)}
+    print(f"S - C per held-out pair: {paired['mean']:+.4f} +- {paired['standard_error']:.4f} (standard error), "
+          f"S above C on {paired['pairs_s_above_c']} of {paired['pairs']}", flush=True)
     results = {
         "command": "uv run python experiments/evreconnet_s/run.py" + (" --ship" if args.ship else "")
                    + (f" --config {os.path.relpath(args.config, ROOT)}" if args.config != HERE / "config.toml" else "")
@@ -285,6 +291,7 @@ def main() -> None:
         "parity_rate_vs_torch_max_abs": parity,
         "table_iv_ms_ssim_per_condition": table_iv,
         "table_v_ms_ssim_mean": table_v,
+        "s_minus_c_per_pair": paired,
         "training": {m: {"history": v["history"], "train_s": v["train_s"], "config": v["config"],
                          "best_epoch": v["best_epoch"], "start_val_score": v["start_val_score"]}
                      for m, v in trained.items()},
