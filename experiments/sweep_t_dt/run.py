@@ -7,7 +7,7 @@ At inference, with the shipped networks (no retraining per setting):
 
 - ``evreconnet-s`` (the spiking network, trained at T = 10) is presented event tensors of
   T bins of the window ``[t - dt, t + dt)``: the network presents bins one after
-  another (one input channel, each bin held for a fixed 10 ms), so it takes any T
+  another (one input channel, each bin held for ``steps_per_bin`` steps), so it takes any T
   through :meth:`evvpr.snn.network.Network.with_config` (``bins = T``);
 - ``evreconnet-c`` (the CNN on the event image) takes no bins: only dt is swept;
 - reference methods (``raw``) do not depend on either and are evaluated with each dt.
