@@ -13,7 +13,13 @@ them), normalised once by :func:`evvpr.snn.network.prepare_input`. Measured:
   the integrate-and-fire neuron of nengo's ``SpikingRectifiedLinear`` up to its
   several-spikes-per-step rule; the same lowpass synapses and readout), the torch
   convolutions of the CNN, eager, ``torch.no_grad``;
-- ``cnn``: one forward pass of the torch CNN on the mean bin (one image).
+- ``cnn``: one forward pass of the torch CNN on the mean bin (one image);
+- training steps (``train_*``): loss and weight gradients (binary cross-entropy of the
+  logit) on one 176x176 crop at the shipped ``evreconnet-s`` discretisation (one step
+  per bin, 10 steps), spiking forward and surrogate backward: JAX through
+  ``lax.scan`` and unrolled (``FitConfig.unroll``, the default) with
+  :func:`evvpr.snn.train.loss_fn`, and snntorch by backpropagation through time
+  (its default arctan surrogate; the derivative differs, the work is the same).
 
 Both simulations start from zero voltages, so their outputs are compared
 (``max_abs_logit_diff``, and the fraction of pixels within 0.05): they differ where
@@ -23,7 +29,8 @@ one spike per step while nengo's rule emits several (the trained biases alone dr
 some neurons that fast), and each spike that differs changes every later layer. They
 are compared again on the input scaled down 20 times, and on a small U-Net with zero
 biases (16x16, 30 steps per bin), where the two must agree to float rounding. Targets of the issue: the JAX SNN at least 2x faster
-than snntorch, and its cost per simulated step within 1.5x of one CNN forward.
+than snntorch, and its cost per simulated step within 1.5x of one CNN forward (the
+training timings have no target).
 Each timing is the median of ``--repeat`` runs after one warm-up, in CPU seconds of
 the process (robust to other processes on the machine); median wall times are
 recorded too. Results go to ``bench_snn.json`` next to this script.
@@ -118,9 +125,9 @@ def snntorch_network(net, model):
                 shapes[op.name] = probe[op.name][1].shape
         return {k: (torch.zeros(v), torch.zeros(v)) for k, v in shapes.items()}
 
-    def simulate(bins, steps_per_bin):
+    def simulate(bins, steps_per_bin, grad=False):
         """bins (T, 1, 1, H, W) torch; returns the readout logit of the last bin (mean over its steps)."""
-        with torch.no_grad():
+        with torch.set_grad_enabled(grad):
             state = init(bins[0])
             readout = torch.zeros_like(bins[0])
             ra = float(np.exp(-cfg.dt / cfg.readout.tau))
@@ -134,6 +141,36 @@ def snntorch_network(net, model):
             return value
 
     return simulate
+
+
+def train_steps(net, model, x, repeat: int) -> dict:
+    """Timings of one training step (see the module notes) on a 176x176 crop of ``x``."""
+    import jax
+    import torch
+
+    from evvpr.snn.train import loss_fn
+
+    net1 = net.with_steps_per_bin(1)
+    xc = x[:, :, :176, :176, :]
+    target = (np.random.default_rng(1).random((1, 176, 176)) < 0.1).astype(np.float32)
+    key = jax.random.key(0)
+    out = {}
+    for name, unroll in (("train_jax_scan", False), ("train_jax_unrolled", True)):
+        step = jax.jit(jax.value_and_grad(lambda p, u=unroll: loss_fn(p, net1, xc, target, key, mode="surrogate",
+                                                                       loss="bce", unroll=u)))
+        out[name] = timed(lambda: jax.block_until_ready(step(net1.params)), max(1, repeat - 1))
+    snnt = snntorch_network(net1, model)
+    bins = torch.from_numpy(np.transpose(np.asarray(xc), (0, 1, 4, 2, 3)).copy())
+    y = torch.from_numpy(target[:, None])
+
+    def torch_step():
+        model.zero_grad()
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(snnt(bins, 1, grad=True), y)
+        loss.backward()
+        return loss
+
+    out["train_snntorch"] = timed(torch_step, max(1, repeat - 1))
+    return out
 
 
 def main() -> None:
@@ -199,10 +236,12 @@ def main() -> None:
         torch.from_numpy(np.transpose(np.asarray(xs), (0, 1, 4, 2, 3)).copy()), 30).numpy()
     small_gap = float(np.abs(small_jax - small_torch).max())
     results = {"jax_snn": timed(jax_run, args.repeat), "snntorch": timed(torch_run, max(1, args.repeat - 1)),
-               "cnn": timed(cnn_run, max(5, args.repeat))}
+               "cnn": timed(cnn_run, max(5, args.repeat)), **train_steps(net, model, x, args.repeat)}
     per_step = results["jax_snn"]["cpu_s"] / steps
     ratios = {
         "snntorch_over_jax": results["snntorch"]["cpu_s"] / results["jax_snn"]["cpu_s"],
+        "train_scan_over_unrolled": results["train_jax_scan"]["cpu_s"] / results["train_jax_unrolled"]["cpu_s"],
+        "train_snntorch_over_jax_unrolled": results["train_snntorch"]["cpu_s"] / results["train_jax_unrolled"]["cpu_s"],
         "jax_step_over_cnn_forward": per_step / results["cnn"]["cpu_s"],
         "jax_inference_over_cnn_forward": results["jax_snn"]["cpu_s"] / results["cnn"]["cpu_s"],
     }
