@@ -199,9 +199,9 @@ def run(
     unroll
         Trace every step as straight-line code instead of a ``lax.scan`` (same
         result). XLA on CPU differentiates a network unrolled over its steps several
-        times faster than the scan of it (about 7x for the edge U-Net), at the cost
-        of compiling one copy of the cell per step: for training on short
-        presentations.
+        times faster than the scan of it (4.6x for the edge U-Net in
+        ``benchmarks/bench_snn.py``), at the cost of compiling one copy of the cell
+        per step: for training on short presentations.
 
     Returns
     -------

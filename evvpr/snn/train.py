@@ -317,7 +317,7 @@ class FitConfig:
         Recompute time steps in the backward pass (memory bounded by one step, slower).
     unroll
         Differentiate a straight-line time loop instead of a ``lax.scan`` (the same
-        loss and gradients): about 7x faster steps on CPU for the shipped network's 10
+        loss and gradients): 4.6x faster steps on CPU for the shipped network's 10
         steps, compiling one copy of the network per step (turn off for long
         presentations).
     loss
@@ -425,14 +425,12 @@ def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | 
     """The :class:`FitConfig` loss for prepared inputs ``x`` (T, N, H, W, 1) and edge maps ``y`` (N, H, W):
     MSE of ``sigmoid(logit)`` or binary cross-entropy of the logit (``loss``), plus ``ssim_weight * (1 - SSIM)``
     and ``ms_ssim_weight * (1 - MS-SSIM)`` of the probabilities."""
-    from dataclasses import replace
-
     import jax
     import jax.numpy as jnp
 
     from evvpr.snn.network import simulate
 
-    res = simulate(replace(net, params=params), x, key=key, mode=mode, steps_per_bin=steps_per_bin, remat=remat,
+    res = simulate(_with_params(net, params), x, key=key, mode=mode, steps_per_bin=steps_per_bin, remat=remat,
                    prepared=True, unroll=unroll)
     logits = res.logits[:, 0]
     p = jax.nn.sigmoid(logits)
