@@ -29,6 +29,16 @@ ROOT = HERE.parents[1]
 WORK = ROOT / "out" / "train_evreconnet_c"
 TRAIN_SEEDS, VAL_SEED, TEST_SEED = (1, 2, 3), 4, 5
 
+#: Departures from ``config.toml`` measured in the README (``--variant NAME``): section -> fields.
+VARIANTS = {
+    "window15": {"data": {"dt_us": 15_000}},
+    "window10": {"data": {"dt_us": 10_000}},
+    "tensor6": {"data": {"input_kind": "event_tensor", "bins": 6}},
+    "tensor10": {"data": {"input_kind": "event_tensor", "bins": 10}},
+    "full-frames": {"train": {"crop": None, "batch_size": 3}},
+    "widths12": {"model": {"widths": (12, 24, 48, 96)}},
+}
+
 
 def make_worlds(window_after_us: int | None = None) -> dict[int, Path]:
     """The tiny worlds of every seed (built once, events centred on each frame as
@@ -61,10 +71,25 @@ def _relative(value):
     return value
 
 
-def score_test_world(folder: Path, model) -> dict:
+def variant_config(path: Path, name: str):
+    """The training config of ``path`` with :data:`VARIANTS` ``[name]`` applied, its own
+    ``out_dir`` and ``resume`` on (a finished run is only scored again)."""
+    from dataclasses import replace
+
+    from evvpr.edges.train import load_train_config
+
+    config = load_train_config(path)
+    change = VARIANTS[name]
+    pairs = replace(config.pairs, **change.get("data", {}))
+    model = replace(config.model, **change.get("model", {}), in_channels=pairs.channels)
+    return replace(config, pairs=pairs, model=model, out_dir=os.fspath(WORK / f"variant_{name}"), resume=True,
+                   **change.get("train", {}))
+
+
+def score_world(folder: Path, model) -> dict:
     from evvpr.pipeline import edge_scores
 
-    rows = edge_scores(folder, {"evreconnet-c": model, "canny-aps": "canny-aps"}, WORK / "test_edges")
+    rows = edge_scores(folder, {"evreconnet-c": model, "canny-aps": "canny-aps"}, WORK / f"edges_{folder.name}")
     for name, row in rows.items():
         print(f"{name:10s} evreconnet-c {row['evreconnet-c']:.3f}  canny-aps {row['canny-aps']:.3f}", flush=True)
     means = {name: float(np.mean([r[name] for r in rows.values()])) for name in ("evreconnet-c", "canny-aps")}
@@ -88,8 +113,13 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=HERE / "config.toml", help="training config")
     parser.add_argument("--window-after-us", type=int, default=None,
                         help="worlds whose events run this long past each frame (default: as long as before it)")
-    parser.add_argument("--tag", default="", help="suffix of results.json (e.g. _centred)")
+    parser.add_argument("--variant", choices=sorted(VARIANTS),
+                        help="train and score a departure from the config (README), in out/.../variant_NAME")
+    parser.add_argument("--tag", default=None, help="suffix of results.json (default: _NAME with --variant)")
     args = parser.parse_args()
+    if args.variant and (args.ship or args.skip_train):
+        parser.error("--variant trains its own model: it takes neither --ship nor --skip-train")
+    tag = args.tag if args.tag is not None else (f"_{args.variant}" if args.variant else "")
 
     import torch
 
@@ -103,9 +133,10 @@ def main() -> None:
     world_seconds = time.perf_counter() - started
     training = None
     if not args.skip_train:
-        result = train_edges(args.config)
+        result = train_edges(variant_config(args.config, args.variant) if args.variant else args.config)
         training = {
             "seconds": result.seconds,
+            "epoch_seconds": sum(h["seconds"] for h in result.history),
             "best_epoch": result.best_epoch,
             "best_val_ms_ssim": result.best_score,
             "history": result.history,
@@ -126,7 +157,8 @@ def main() -> None:
         model = load_reconstructor(best)
     else:
         model = load_reconstructor("evreconnet-c")
-    scores = score_test_world(folders[TEST_SEED], model)
+    validation = score_world(folders[VAL_SEED], model)
+    scores = score_world(folders[TEST_SEED], model)
     print(f"mean over conditions: evreconnet-c {scores['mean']['evreconnet-c']:.3f}, "
           f"canny-aps {scores['mean']['canny-aps']:.3f}")
     out = {
@@ -134,18 +166,21 @@ def main() -> None:
         + (" --skip-train" if args.skip_train else "")
         + (f" --config {os.path.relpath(args.config.resolve(), ROOT)}" if args.config != HERE / "config.toml" else "")
         + (f" --window-after-us {args.window_after_us}" if args.window_after_us is not None else "")
-        + (f" --tag {args.tag}" if args.tag else ""),
+        + (f" --variant {args.variant}" if args.variant else "")
+        + (f" --tag {args.tag}" if args.tag is not None else ""),
         "worlds": {"train_seeds": TRAIN_SEEDS, "val_seed": VAL_SEED, "test_seed": TEST_SEED, "size": "tiny",
                    "window_after_us": args.window_after_us, "seconds": world_seconds},
+        "variant": VARIANTS.get(args.variant),
         "training": training,
+        "validation": validation,
         "test": scores,
         "target": "evreconnet-c >= 0.80 MS-SSIM averaged over conditions, above canny-aps in the over-exposed "
                   "(daytime) and night conditions",
         "seconds": time.perf_counter() - started,
         "machine": machine(),
     }
-    (HERE / f"results{args.tag}.json").write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {HERE / f'results{args.tag}.json'}")
+    (HERE / f"results{tag}.json").write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {HERE / f'results{tag}.json'}")
 
 
 if __name__ == "__main__":
