@@ -37,6 +37,7 @@ VARIANTS = {
     "tensor10": {"data": {"input_kind": "event_tensor", "bins": 10}},
     "full-frames": {"train": {"crop": None, "batch_size": 3}},
     "widths12": {"model": {"widths": (12, 24, 48, 96)}},
+    "full-frames-widths12": {"train": {"crop": None, "batch_size": 3}, "model": {"widths": (12, 24, 48, 96)}},
 }
 
 
