@@ -38,6 +38,7 @@ VARIANTS = {
     "full-frames": {"train": {"crop": None, "batch_size": 3}},
     "widths12": {"model": {"widths": (12, 24, 48, 96)}},
     "full-frames-widths12": {"train": {"crop": None, "batch_size": 3}, "model": {"widths": (12, 24, 48, 96)}},
+    "full-frames-tensor6": {"train": {"crop": None, "batch_size": 3}, "data": {"input_kind": "event_tensor", "bins": 6}},
 }
 
 
