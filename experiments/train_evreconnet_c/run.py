@@ -12,6 +12,7 @@ Usage (from the repository root)::
 
     uv run python experiments/train_evreconnet_c/run.py --ship
     uv run python experiments/train_evreconnet_c/run.py --skip-train   # score the shipped model
+    uv run python experiments/train_evreconnet_c/run.py --variant tensor6   # a departure measured in the README
 """
 
 from __future__ import annotations
