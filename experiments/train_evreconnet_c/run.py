@@ -31,15 +31,18 @@ WORK = ROOT / "out" / "train_evreconnet_c"
 TRAIN_SEEDS, VAL_SEED, TEST_SEED = (1, 2, 3), 4, 5
 
 #: Departures from ``config.toml`` measured in the README (``--variant NAME``): section -> fields.
+_FULL_FRAMES = {"crop": None, "batch_size": 3}  # whole frames, about the pixels of 8 crops
+_WIDTHS12 = {"widths": (12, 24, 48, 96)}
+_TENSOR6 = {"input_kind": "event_tensor", "bins": 6}
 VARIANTS = {
     "window15": {"data": {"dt_us": 15_000}},
     "window10": {"data": {"dt_us": 10_000}},
-    "tensor6": {"data": {"input_kind": "event_tensor", "bins": 6}},
-    "tensor10": {"data": {"input_kind": "event_tensor", "bins": 10}},
-    "full-frames": {"train": {"crop": None, "batch_size": 3}},
-    "widths12": {"model": {"widths": (12, 24, 48, 96)}},
-    "full-frames-widths12": {"train": {"crop": None, "batch_size": 3}, "model": {"widths": (12, 24, 48, 96)}},
-    "full-frames-tensor6": {"train": {"crop": None, "batch_size": 3}, "data": {"input_kind": "event_tensor", "bins": 6}},
+    "tensor6": {"data": _TENSOR6},
+    "tensor10": {"data": {**_TENSOR6, "bins": 10}},
+    "full-frames": {"train": _FULL_FRAMES},
+    "widths12": {"model": _WIDTHS12},
+    "full-frames-widths12": {"train": _FULL_FRAMES, "model": _WIDTHS12},
+    "full-frames-tensor6": {"train": _FULL_FRAMES, "data": _TENSOR6},
 }
 
 
