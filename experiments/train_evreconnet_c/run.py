@@ -33,6 +33,7 @@ TRAIN_SEEDS, VAL_SEED, TEST_SEED = (1, 2, 3), 4, 5
 #: Departures from ``config.toml`` measured in the README (``--variant NAME``): section -> fields.
 _FULL_FRAMES = {"crop": None, "batch_size": 3}  # whole frames, about the pixels of 8 crops
 _WIDTHS12 = {"widths": (12, 24, 48, 96)}
+_WIDTHS16 = {"widths": (16, 32, 64, 128)}
 _TENSOR6 = {"input_kind": "event_tensor", "bins": 6}
 VARIANTS = {
     "window15": {"data": {"dt_us": 15_000}},
@@ -43,6 +44,8 @@ VARIANTS = {
     "widths12": {"model": _WIDTHS12},
     "full-frames-widths12": {"train": _FULL_FRAMES, "model": _WIDTHS12},
     "full-frames-tensor6": {"train": _FULL_FRAMES, "data": _TENSOR6},
+    "full-frames-widths16": {"train": _FULL_FRAMES, "model": _WIDTHS16},
+    "full-frames-widths12-80epochs": {"train": {**_FULL_FRAMES, "epochs": 80}, "model": _WIDTHS12},
 }
 
 
