@@ -77,9 +77,8 @@ def score_video(h5: Path, models: list[str]) -> dict:
             bound[window] = float(np.mean(ms_ssim(truth * seen, truth, data_range=1.0, reduction="none")))
     row = {"frames": len(times), "t_us": times.tolist(), "edge_fraction": float(truth.mean()),
            "event_fraction": coverage, "bound_r0": bound}
-    for name, model in loaded.items():
-        out = reconstruct_recording(h5, WORK / f"{h5.stem}_{Path(name).stem}.h5", model=model, times_us=times,
-                                    overwrite=True)
+    for k, (name, model) in enumerate(loaded.items()):  # numbered: checkpoints are all called best.safetensors
+        out = reconstruct_recording(h5, WORK / f"{h5.stem}_model{k}.h5", model=model, times_us=times, overwrite=True)
         images = read_edges(out.path)["data"].astype(np.float64) / 255.0
         row[name] = float(np.mean(ms_ssim(images, truth, data_range=1.0, reduction="none")))
     return row
