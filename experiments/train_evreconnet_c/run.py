@@ -46,24 +46,34 @@ VARIANTS = {
     "full-frames-tensor6": {"train": _FULL_FRAMES, "data": _TENSOR6},
     "full-frames-widths16": {"train": _FULL_FRAMES, "model": _WIDTHS16},
     "full-frames-widths12-80epochs": {"train": {**_FULL_FRAMES, "epochs": 80}, "model": _WIDTHS12},
+    # the training worlds driven again at these mean speeds (m/s; the worlds' default is 10) and added
+    "speeds5-20": {"speeds": (5.0, 20.0)},
 }
 
 
-def make_worlds(window_after_us: int | None = None) -> dict[int, Path]:
-    """The tiny worlds of every seed (built once, events centred on each frame as
+def make_worlds(window_after_us: int | None = None, *, mean_speed_mps: float | None = None,
+                seeds: tuple[int, ...] = (*TRAIN_SEEDS, VAL_SEED, TEST_SEED)) -> dict[int, Path]:
+    """The tiny worlds of ``seeds`` (built once, events centred on each frame as
     ``sim.scenes`` builds them by default); with ``window_after_us`` their events run
-    that long past each frame instead (``worlds_after<N>us/``)."""
+    that long past each frame instead (``worlds_after<N>us/``); with ``mean_speed_mps``
+    they are driven at that mean speed (``worlds_speed<V>/``)."""
     from dataclasses import replace
 
     from sim.scenes.world import SIZES, synth
 
-    root = WORK / ("worlds" if window_after_us is None else f"worlds_after{window_after_us}us")
+    spec = replace(SIZES["tiny"], window_after_us=window_after_us)
+    root = WORK / "worlds"
+    if window_after_us is not None:
+        root = WORK / f"worlds_after{window_after_us}us"
+    if mean_speed_mps is not None:
+        spec = replace(spec, mean_speed_mps=float(mean_speed_mps))
+        root = root.with_name(f"{root.name}_speed{mean_speed_mps:g}")
     folders = {}
-    for seed in (*TRAIN_SEEDS, VAL_SEED, TEST_SEED):
+    for seed in seeds:
         folder = root / f"seed{seed}"
         if not (folder / "manifest.json").is_file():
             start = time.perf_counter()
-            synth(folder, size=replace(SIZES["tiny"], window_after_us=window_after_us), seed=seed, overwrite=True)
+            synth(folder, size=spec, seed=seed, overwrite=True)
             print(f"world seed {seed}: {time.perf_counter() - start:.0f} s", flush=True)
         folders[seed] = folder
     return folders
@@ -91,8 +101,15 @@ def variant_config(path: Path, name: str):
     change = VARIANTS[name]
     pairs = replace(config.pairs, **change.get("data", {}))
     model = replace(config.model, **change.get("model", {}), in_channels=pairs.channels)
+    base = os.fspath(WORK / "worlds")
+    extra = []
+    for speed in change.get("speeds", ()):
+        root = os.fspath(make_worlds(mean_speed_mps=speed, seeds=TRAIN_SEEDS)[TRAIN_SEEDS[0]].parent)
+        extra += [root + f[len(base):] for f in map(os.path.normpath, config.train_files) if f.startswith(base + os.sep)]
+    if change.get("speeds") and not extra:
+        raise SystemExit(f"--variant {name}: no training file of {path} lies in {base}")
     return replace(config, pairs=pairs, model=model, out_dir=os.fspath(WORK / f"variant_{name}"), resume=True,
-                   **change.get("train", {}))
+                   train_files=config.train_files + tuple(extra), **change.get("train", {}))
 
 
 def score_world(folder: Path, model) -> dict:
