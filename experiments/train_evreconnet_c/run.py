@@ -96,18 +96,17 @@ def variant_config(path: Path, name: str):
     from dataclasses import replace
 
     from evvpr.edges.train import load_train_config
+    from sim.scenes import Manifest
 
     config = load_train_config(path)
     change = VARIANTS[name]
     pairs = replace(config.pairs, **change.get("data", {}))
     model = replace(config.model, **change.get("model", {}), in_channels=pairs.channels)
-    base = os.fspath(WORK / "worlds")
-    extra = []
+    extra = []  # the training worlds driven at other speeds, their files in glob order as the config lists them
     for speed in change.get("speeds", ()):
-        root = os.fspath(make_worlds(mean_speed_mps=speed, seeds=TRAIN_SEEDS)[TRAIN_SEEDS[0]].parent)
-        extra += [root + f[len(base):] for f in map(os.path.normpath, config.train_files) if f.startswith(base + os.sep)]
-    if change.get("speeds") and not extra:
-        raise SystemExit(f"--variant {name}: no training file of {path} lies in {base}")
+        for folder in make_worlds(mean_speed_mps=speed, seeds=TRAIN_SEEDS).values():
+            manifest = Manifest.load(folder)
+            extra += sorted(os.fspath(manifest.file(t["name"])) for t in manifest.traverses)
     return replace(config, pairs=pairs, model=model, out_dir=os.fspath(WORK / f"variant_{name}"), resume=True,
                    train_files=config.train_files + tuple(extra), **change.get("train", {}))
 
