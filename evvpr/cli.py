@@ -210,6 +210,10 @@ def _cmd_edges(args: argparse.Namespace) -> int:
     from evvpr.sampling import resolve_sample_times
 
     reconstructor = load_reconstructor(args.model)
+    if args.flip_average:
+        if not hasattr(reconstructor, "flip_average"):
+            raise ValueError(f"--flip-average needs a U-Net reconstructor; {args.model} is {type(reconstructor).__name__}")
+        reconstructor.flip_average = True
     times = resolve_sample_times(args.input, times=args.times, every=args.every,
                                  dt_us=int(reconstructor.settings.get("dt_us", 0)) or 1,
                                  unit=args.times_unit)
@@ -382,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     when.add_argument("--times", metavar="FILE|gps", help="sample times from a text file, or the GPS fixes")
     when.add_argument("--every", metavar="DURATION", help="regular sample times, e.g. 1s or 250ms")
     p.add_argument("--times-unit", choices=["auto", "s", "us"], default="auto", help="unit of the times file")
+    p.add_argument("--flip-average", action="store_true",
+                   help="U-Net models: average each image's edges with those of its mirror image (2x compute)")
     p.add_argument("--overwrite", action="store_true")
 
     from evvpr.vpr.registry import DESCRIPTORS

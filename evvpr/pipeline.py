@@ -358,7 +358,7 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
 
     from evvpr import energy
     from evvpr.edges.data import represent_window
-    from evvpr.edges.registry import load_reconstructor
+    from evvpr.edges.registry import EVENT_INPUT_KINDS, load_reconstructor
     from evvpr.snn.reconstruct import SNNReconstructor
 
     for mode in modes:
@@ -370,7 +370,7 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
         recon = model if callable(model) else load_reconstructor(model)
         if steps_per_bin is not None and isinstance(recon, SNNReconstructor):
             recon = recon.with_steps_per_bin(steps_per_bin)
-        if recon.input_kind not in ("event_image", "event_tensor"):
+        if recon.input_kind not in EVENT_INPUT_KINDS:
             raise ValueError(f"{recon.name!r} reads {recon.input_kind} input; energy is counted for event networks")
         loaded[recon.name] = recon
     recording = Path(recording)

@@ -11,6 +11,10 @@ Ev-ReconNet inputs (sample time ``t_us``, half-width ``dt_us``, window
 
 - :func:`event_image`: per pixel ``|count_on - count_off|``, standardised over the
   image to zero mean and unit standard deviation; (H, W) float32.
+- :func:`polarity_image`: the event image with its polarities kept apart: OFF and
+  ON counts (channels 0 and 1, as :func:`polarity_histogram`), standardised together;
+  (2, H, W) float32. A thin bar that crosses a pixel fires both polarities, which
+  ``|count_on - count_off|`` cancels.
 - :func:`event_tensor`: ``bins`` equal time bins, per bin the count of events of
   either polarity, the whole tensor divided by its maximum and scaled to [0, 255];
   (T, H, W) float32.
@@ -59,6 +63,7 @@ __all__ = [
     "event_image",
     "event_tensor",
     "polarity_histogram",
+    "polarity_image",
     "preview_image",
     "represent",
     "represent_batch",
@@ -339,6 +344,32 @@ def event_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> np.
     return standardize_image(np.abs(signed_count_image(events, t0_us=t0, t1_us=t1)))
 
 
+def polarity_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> np.ndarray:
+    """The event image with its polarities apart: a two-channel CNN input.
+
+    Per pixel the OFF (channel 0) and ON (channel 1) counts of the events in
+    ``[t_us - dt_us, t_us + dt_us)`` (:func:`polarity_histogram`), standardised over
+    both channels together to zero mean and unit (population) standard deviation, so
+    the two keep their relative scale. No events give zeros.
+
+    Parameters
+    ----------
+    events
+        Events in time order (those outside the window are ignored).
+    t_us
+        Sample time, microseconds.
+    dt_us
+        Half-width of the window, microseconds (default 0.1 s).
+
+    Returns
+    -------
+    numpy.ndarray
+        float32, shape (2, H, W).
+    """
+    t0, t1 = window_bounds(t_us, dt_us)
+    return standardize_image(polarity_histogram(events, t0_us=t0, t1_us=t1))
+
+
 def event_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bins: int = DEFAULT_BINS) -> np.ndarray:
     """Ev-ReconNet's event tensor: the SNN input.
 
@@ -578,6 +609,10 @@ def _image(e: Events, t: int, c: RepresentConfig) -> np.ndarray:
     return event_image(e, t, dt_us=c.dt_us)
 
 
+def _polarity_image(e: Events, t: int, c: RepresentConfig) -> np.ndarray:
+    return polarity_image(e, t, dt_us=c.dt_us)
+
+
 def _tensor(e: Events, t: int, c: RepresentConfig) -> np.ndarray:
     return event_tensor(e, t, dt_us=c.dt_us, bins=c.bins)
 
@@ -645,6 +680,13 @@ for _spec in (
         _polarity,
         _shape_two,
         _preview_channels,
+    ),
+    RepresentationSpec(
+        "polarity-image",
+        "the event image with polarities apart: OFF and ON counts, standardised together (2, H, W)",
+        _polarity_image,
+        _shape_two,
+        lambda a: _red_blue(a[1] - a.min(), a[0] - a.min()),
     ),
     RepresentationSpec(
         "timesurface",

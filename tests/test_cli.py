@@ -154,6 +154,14 @@ def test_edges_on_real_recording_and_simulated_video(real_file, tmp_path, capsys
     assert len(expected) >= 4
     assert np.array_equal(times, expected)
     assert images.shape == (len(expected), 240, 320)
+    mirrored, two = tmp_path / "dvx_flip.h5", tmp_path / "two.txt"
+    two.write_text("\n".join(str(t) for t in times[:2]) + "\n")
+    assert main(["edges", str(rec), str(mirrored), "--times", str(two), "--times-unit", "us", "--flip-average"]) == 0
+    assert json.loads(read_edges(mirrored)["attrs"]["settings"])["flip_average"] is True
+    assert not np.array_equal(read_edges(mirrored)["data"], images[:2])
+    out = run("edges", str(rec), str(tmp_path / "no.h5"), "--every", "1s", "--model", "canny-aps", "--flip-average")
+    assert out.returncode == 1 and "--flip-average needs a U-Net reconstructor" in out.stderr
+    assert not (tmp_path / "no.h5").exists()
 
     video = tmp_path / "drive.h5"
     assert main(["simulate", str(real_file("drive_346x260.mp4")), str(video), "--preset", "ideal"]) == 0

@@ -19,6 +19,7 @@ from evvpr.represent import (
     event_image,
     event_tensor,
     polarity_histogram,
+    polarity_image,
     preview_image,
     represent,
     represent_batch,
@@ -33,7 +34,7 @@ from evvpr.represent import (
 from .conftest import make_events
 
 SMALL = SensorSize(5, 7)
-KINDS = ["image", "tensor", "voxel", "signed", "polarity", "timesurface"]
+KINDS = ["image", "tensor", "voxel", "signed", "polarity", "polarity-image", "timesurface"]
 
 
 # ------------------------------------------------------------------ helpers
@@ -192,6 +193,7 @@ def test_empty_and_outside_windows_give_zeros_of_the_documented_shape(kind, t):
         "voxel": (4, 6, 8),
         "signed": (6, 8),
         "polarity": (2, 6, 8),
+        "polarity-image": (2, 6, 8),
         "timesurface": (2, 6, 8),
     }
     assert config.shape(size) == expected[kind]
@@ -279,6 +281,10 @@ def test_event_tensor_counts_match_tonic_to_frame(bins):
         diff = np.abs(frames[0, 1].astype(np.float64) - frames[0, 0])
         np.testing.assert_allclose(
             event_image(ev, t, dt_us=dt), (diff - diff.mean()) / diff.std(), rtol=1e-5, atol=1e-6
+        )
+        both = frames[0].astype(np.float64)
+        np.testing.assert_allclose(
+            polarity_image(ev, t, dt_us=dt), (both - both.mean()) / both.std(), rtol=1e-5, atol=1e-6
         )
 
 

@@ -1,7 +1,8 @@
 """Edge data: training pairs from recordings, and edge images of whole recordings.
 
 Training pairs (:func:`build_pairs`): for each target time ``t`` of an evvpr HDF5
-recording, the input is Ev-ReconNet's event image (or event tensor) of the window
+recording, the input is Ev-ReconNet's event image (or the polarity image, or the
+event tensor) of the window
 ``[t - dt_us, t + dt_us)`` (:mod:`evvpr.represent`), and the target is either
 
 - ``target = "canny"``: Canny edges (:mod:`evvpr.edges.canny`) of the intensity
@@ -36,6 +37,7 @@ import numpy as np
 
 from evvpr.edges.checkpoint import file_sha256
 from evvpr.edges.canny import CannyConfig, canny_edges
+from evvpr.edges.registry import EVENT_INPUT_KINDS
 from evvpr.errors import DestinationExistsError, EventFormatError, EvvprError
 
 __all__ = [
@@ -75,7 +77,8 @@ class PairsConfig:
     canny
         Canny settings for ``target = "canny"`` (recorded in the manifest).
     input_kind
-        ``"event_image"`` (Ev-ReconNet-C) or ``"event_tensor"``.
+        ``"event_image"`` (Ev-ReconNet-C), ``"polarity_image"`` or ``"event_tensor"``
+        (:func:`represent_window`).
     dt_us
         Half-width of the event window, microseconds (Ev-ReconNet: 0.1 s).
     bins
@@ -102,8 +105,8 @@ class PairsConfig:
     def __post_init__(self) -> None:
         if self.target not in ("canny", "edges"):
             raise ValueError(f"target must be 'canny' or 'edges', found {self.target!r}")
-        if self.input_kind not in ("event_image", "event_tensor"):
-            raise ValueError(f"input_kind must be 'event_image' or 'event_tensor', found {self.input_kind!r}")
+        if self.input_kind not in EVENT_INPUT_KINDS:
+            raise ValueError(f"input_kind must be one of {EVENT_INPUT_KINDS}, found {self.input_kind!r}")
         if isinstance(self.canny, dict):
             object.__setattr__(self, "canny", CannyConfig(**self.canny))
         for name in ("dt_us", "bins", "stride"):
@@ -114,7 +117,7 @@ class PairsConfig:
 
     @property
     def channels(self) -> int:
-        return 1 if self.input_kind == "event_image" else self.bins
+        return {"event_image": 1, "polarity_image": 2}.get(self.input_kind, self.bins)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -164,14 +167,21 @@ class EdgePairs:
 
 
 def represent_window(events, t_us: int, *, input_kind: str, dt_us: int, bins: int) -> np.ndarray:
-    """The network input of the window centred at ``t_us``: float32 (C, H, W)."""
-    from evvpr.represent import event_image, event_tensor
+    """The network input of the window centred at ``t_us``: float32 (C, H, W).
+
+    ``input_kind`` is one of :data:`~evvpr.edges.registry.EVENT_INPUT_KINDS`: the event
+    image (C = 1), the polarity image (C = 2, OFF then ON) or the event tensor
+    (C = ``bins``) of :mod:`evvpr.represent`.
+    """
+    from evvpr.represent import event_image, event_tensor, polarity_image
 
     if input_kind == "event_image":
         return event_image(events, int(t_us), dt_us=dt_us)[None]
+    if input_kind == "polarity_image":
+        return polarity_image(events, int(t_us), dt_us=dt_us)
     if input_kind == "event_tensor":
         return event_tensor(events, int(t_us), dt_us=dt_us, bins=bins)
-    raise ValueError(f"input_kind must be 'event_image' or 'event_tensor', found {input_kind!r}")
+    raise ValueError(f"input_kind must be one of {EVENT_INPUT_KINDS}, found {input_kind!r}")
 
 
 def edges_file(path: str | os.PathLike[str], config: PairsConfig = PairsConfig()) -> Path:

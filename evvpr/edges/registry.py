@@ -29,6 +29,7 @@ import numpy as np
 from evvpr.registry import Registry
 
 __all__ = [
+    "EVENT_INPUT_KINDS",
     "INPUT_KINDS",
     "Reconstructor",
     "ReconstructorSpec",
@@ -38,9 +39,12 @@ __all__ = [
     "load_reconstructor",
 ]
 
-#: What a reconstructor takes: Ev-ReconNet's event image (N, 1, H, W) float32, its event
-#: tensor (N, T, H, W) float32, or intensity frames (N, H, W) uint8.
-INPUT_KINDS = ("event_image", "event_tensor", "aps")
+#: The event inputs a network can take: Ev-ReconNet's event image (N, 1, H, W), the
+#: polarity image (N, 2, H, W) or the event tensor (N, T, H, W), all float32
+#: (:func:`evvpr.edges.data.represent_window`).
+EVENT_INPUT_KINDS = ("event_image", "polarity_image", "event_tensor")
+#: What a reconstructor takes: an event input, or intensity frames (N, H, W) uint8.
+INPUT_KINDS = (*EVENT_INPUT_KINDS, "aps")
 
 #: The checkpoint of ``evreconnet-c`` shipped with evvpr (``.safetensors`` + ``.json``).
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "evreconnet_c"
@@ -126,7 +130,7 @@ class UNetReconstructor:
     name
         Name recorded with outputs.
     input_kind
-        ``"event_image"`` (Ev-ReconNet-C) or ``"event_tensor"``.
+        One of :data:`EVENT_INPUT_KINDS` (Ev-ReconNet-C: ``"event_image"``).
     dt_us, bins
         The representation window (half-width, microseconds) and time bins the model
         was trained with.
@@ -136,6 +140,11 @@ class UNetReconstructor:
     device
         torch device. The model runs in channels-last memory layout (1.3x faster on
         CPU than the default layout, same results to float rounding).
+    flip_average
+        Also run each image mirrored left to right and average the two edge
+        probabilities (test-time augmentation, twice the compute; the training crops
+        are flipped at random). On the synthetic validation world it adds 0.004 MS-SSIM
+        to the shipped model (``experiments/train_evreconnet_c``).
     """
 
     def __init__(
@@ -148,6 +157,7 @@ class UNetReconstructor:
         bins: int = 10,
         batch_size: int = 1,
         device: str = "cpu",
+        flip_average: bool = False,
         metadata: dict[str, Any] | None = None,
     ) -> None:
         import torch
@@ -159,6 +169,7 @@ class UNetReconstructor:
         self.bins = int(bins)
         self.batch_size = int(batch_size)
         self.device = torch.device(device)
+        self.flip_average = bool(flip_average)
         self.metadata = dict(metadata or {})
 
     @property
@@ -166,6 +177,7 @@ class UNetReconstructor:
         return {
             "dt_us": self.dt_us,
             "bins": self.bins,
+            "flip_average": self.flip_average,
             "architecture": self.model.config.to_dict(),
             "git": self.metadata.get("git"),
             "sha256": self.metadata.get("sha256"),
@@ -182,7 +194,11 @@ class UNetReconstructor:
             for i in range(0, len(batch), self.batch_size):
                 x = torch.from_numpy(batch[i : i + self.batch_size]).to(self.device)
                 x = x.contiguous(memory_format=torch.channels_last)
-                out[i : i + len(x)] = torch.sigmoid(self.model(x))[:, 0].cpu().numpy()
+                p = torch.sigmoid(self.model(x))
+                if self.flip_average:
+                    mirrored = x.flip(-1).contiguous(memory_format=torch.channels_last)
+                    p = (p + torch.sigmoid(self.model(mirrored)).flip(-1)) / 2
+                out[i : i + len(x)] = p[:, 0].cpu().numpy()
         return out
 
 

@@ -64,7 +64,7 @@ class UNetConfig:
         Channels of encoder levels 0 .. depth-1 (finest first); ``len(widths)`` is the
         depth (the paper's network has 4 levels).
     in_channels
-        Input channels: 1 for the event image.
+        Input channels: 1 for the event image, 2 for the polarity image.
     dropout
         Dropout probability after each pooling and each decoder convolution (paper: 0.1).
     """

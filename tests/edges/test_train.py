@@ -152,6 +152,35 @@ def test_pairs_from_frames_match_a_numpy_event_image_and_canny(recordings):
     assert pairs.manifest["pairs"]["canny"] == {"sigma": 1.2, "low": 0.03, "high": 0.08}
 
 
+def test_polarity_image_pairs_train_a_two_channel_model_that_reconstructs(recordings, tmp_path):
+    """OFF and ON counts (channels 0, 1) standardised together, from pairs to a trained
+    checkpoint that ``load_reconstructor`` and ``reconstruct_recording`` read back."""
+    pairs_config = PairsConfig(target="canny", dt_us=DT_US, input_kind="polarity_image",
+                               canny=CannyConfig(sigma=1.0, low=0.05, high=0.2))
+    assert pairs_config.channels == 2
+    pairs = build_pairs(recordings[2:], pairs_config)
+    with H5Reader(recordings[2]) as reader:
+        all_events = reader.read()
+    assert pairs.inputs.shape == (11, 2, 48, 64) and pairs.inputs.dtype == np.float32
+    t = int(pairs.t_us[3])
+    sel = (all_events.t_us >= t - DT_US) & (all_events.t_us < t + DT_US)
+    counts = np.zeros((2, *SIZE.shape))
+    np.add.at(counts, ((all_events.p[sel] > 0).astype(int), all_events.y[sel], all_events.x[sel]), 1)
+    assert counts[0].sum() > 0 and counts[1].sum() > 0  # both polarities fire
+    np.testing.assert_allclose(pairs.inputs[3], (counts - counts.mean()) / counts.std(), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="takes 1 channel.*polarity_image inputs have 2"):
+        _tiny_config(recordings, tmp_path, pairs=pairs_config)
+    config = _tiny_config(recordings, tmp_path / "polarity", pairs=pairs_config, epochs=1,
+                          model=replace(TINY, in_channels=2))
+    result = train_edges(config, progress=False)
+    recon = load_reconstructor(result.best)
+    assert recon.input_kind == "polarity_image" and recon.dt_us == DT_US
+    out = reconstruct_recording(recordings[2], tmp_path / "edges.h5", model=recon, times_us=pairs.t_us)
+    stored = read_edges(out.path)
+    assert stored["attrs"]["input_kind"] == "polarity_image"
+    np.testing.assert_array_equal(stored["data"], np.rint(recon(pairs.inputs) * 255).astype(np.uint8))
+
+
 def test_pairs_from_stored_edges_beside_the_recording(recordings, tmp_path):
     rec = write_recording(tmp_path / "world.h5", seed=4)
     with H5Reader(rec) as reader:
@@ -190,6 +219,21 @@ def _tiny_recon():
     from evvpr.edges.unet import build_unet
 
     return UNetReconstructor(build_unet(TINY, seed=0), dt_us=DT_US)
+
+
+def test_flip_average_is_the_mean_of_the_image_and_its_mirror():
+    from evvpr.edges.registry import UNetReconstructor
+    from evvpr.edges.unet import build_unet
+
+    model = build_unet(TINY, seed=0)
+    plain = UNetReconstructor(model, dt_us=DT_US)
+    averaged = UNetReconstructor(model, dt_us=DT_US, flip_average=True, batch_size=2)
+    x = np.random.default_rng(0).normal(size=(3, 1, 48, 64)).astype(np.float32)
+    mirrored = np.ascontiguousarray(x[..., ::-1])
+    assert np.abs(plain(mirrored)[..., ::-1] - plain(x)).max() > 1e-3  # the network alone is not symmetric
+    np.testing.assert_allclose(averaged(x), (plain(x) + plain(mirrored)[..., ::-1]) / 2, atol=1e-6)
+    np.testing.assert_allclose(averaged(mirrored), averaged(x)[..., ::-1], atol=1e-6)
+    assert averaged.settings["flip_average"] and not plain.settings["flip_average"]
 
 
 # =================================================================== training
