@@ -84,8 +84,8 @@ def normalize(net, sample, *, percentile: float = 99.9, max_rate: float = 100.0)
 
 
 def bins_as_images(net, tensor) -> jnp.ndarray:
-    """Event tensors ``(N, T, H, W)`` as the network sees them, one image per bin: ``(T N, 1, H, W)``."""
+    """Event tensors ``(N, T C, H, W)`` as the network sees them, one image per bin: ``(T N, C, H, W)``."""
     from evvpr.snn.network import prepare_input
 
-    x = prepare_input(net, tensor)  # (T, N, H, W, 1)
+    x = prepare_input(net, tensor)  # (T, N, H, W, C)
     return jnp.transpose(x.reshape(-1, *x.shape[2:]), (0, 3, 1, 2))

@@ -14,7 +14,8 @@ Ev-ReconNet inputs (sample time ``t_us``, half-width ``dt_us``, window
 - :func:`polarity_image`: the event image with its polarities kept apart: OFF and
   ON counts (channels 0 and 1, as :func:`polarity_histogram`), standardised together;
   (2, H, W) float32. A thin bar that crosses a pixel fires both polarities, which
-  ``|count_on - count_off|`` cancels.
+  ``|count_on - count_off|`` cancels. :func:`polarity_tensor` splits the event
+  tensor's bins the same way: (T, 2, H, W), the SNN input of such a network.
 - :func:`event_tensor`: ``bins`` equal time bins, per bin the count of events of
   either polarity, the whole tensor divided by its maximum and scaled to [0, 255];
   (T, H, W) float32.
@@ -64,6 +65,7 @@ __all__ = [
     "event_tensor",
     "polarity_histogram",
     "polarity_image",
+    "polarity_tensor",
     "preview_image",
     "represent",
     "represent_batch",
@@ -405,6 +407,30 @@ def event_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bins:
         out *= np.float32(255.0)
         out /= np.float32(peak)
         return out
+    return (counts * 255.0 / peak).astype(np.float32)
+
+
+def polarity_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bins: int = DEFAULT_BINS) -> np.ndarray:
+    """The event tensor with its polarities apart: the SNN input of a network that
+    takes :func:`polarity_image`.
+
+    The bins of :func:`event_tensor`, each split into the OFF (channel 0) and ON
+    (channel 1) counts, the whole tensor divided by its maximum and multiplied by 255.
+    Summed over the channels, before scaling, it is the event tensor's counts.
+
+    Returns
+    -------
+    numpy.ndarray
+        float32, shape (T, 2, H, W), values in [0, 255].
+    """
+    t0, t1 = window_bounds(t_us, dt_us)
+    window = _select(events, t0, t1)
+    on = window.p > 0
+    counts = np.stack([time_bin_counts(window[~on], t0_us=t0, t1_us=t1, bins=bins),
+                       time_bin_counts(window[on], t0_us=t0, t1_us=t1, bins=bins)], axis=1)
+    peak = int(counts.max()) if counts.size else 0
+    if peak == 0:
+        return np.zeros(counts.shape, np.float32)
     return (counts * 255.0 / peak).astype(np.float32)
 
 

@@ -45,7 +45,7 @@ def test_report_costs_both_networks_on_busy_windows(recording):
     cnn = load_reconstructor("evreconnet-c")
     with h5.H5Reader(recording) as reader:
         t = int(report.times_us[0])
-        x = represent_window(reader.window(t - cnn.dt_us, t + cnn.dt_us), t, input_kind="event_image",
+        x = represent_window(reader.window(t - cnn.dt_us, t + cnn.dt_us), t, input_kind=cnn.input_kind,
                              dt_us=cnn.dt_us, bins=cnn.bins)
     ref = energy.estimate(energy.count_torch(cnn.model, torch.from_numpy(x[None])), "gpu", timesteps=1)
     assert report.estimates["evreconnet-c"][2].total_j == pytest.approx(ref.total_j, rel=1e-12)

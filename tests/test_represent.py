@@ -20,6 +20,7 @@ from evvpr.represent import (
     event_tensor,
     polarity_histogram,
     polarity_image,
+    polarity_tensor,
     preview_image,
     represent,
     represent_batch,
@@ -273,6 +274,7 @@ def test_event_tensor_counts_match_tonic_to_frame(bins):
     assert frames.shape == (bins, 2, *size.shape)  # tonic: (T, P, H, W), P = (OFF, ON)
     counts = time_bin_counts(ev, t0_us=t0, t1_us=t1, bins=bins)
     np.testing.assert_array_equal(counts, frames.sum(axis=1))
+    np.testing.assert_allclose(polarity_tensor(ev, t, dt_us=dt, bins=bins), frames * 255.0 / frames.max(), rtol=1e-6)
     np.testing.assert_allclose(
         event_tensor(ev, t, dt_us=dt, bins=bins), frames.sum(axis=1) * 255.0 / frames.sum(axis=1).max(), rtol=1e-6
     )

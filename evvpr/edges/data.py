@@ -77,8 +77,8 @@ class PairsConfig:
     canny
         Canny settings for ``target = "canny"`` (recorded in the manifest).
     input_kind
-        ``"event_image"`` (Ev-ReconNet-C), ``"polarity_image"`` or ``"event_tensor"``
-        (:func:`represent_window`).
+        ``"event_image"`` (Ev-ReconNet-C), ``"polarity_image"``, ``"event_tensor"``
+        or ``"polarity_tensor"`` (:func:`represent_window`).
     dt_us
         Half-width of the event window, microseconds (Ev-ReconNet: 0.1 s).
     bins
@@ -117,7 +117,7 @@ class PairsConfig:
 
     @property
     def channels(self) -> int:
-        return {"event_image": 1, "polarity_image": 2}.get(self.input_kind, self.bins)
+        return {"event_image": 1, "polarity_image": 2, "polarity_tensor": 2 * self.bins}.get(self.input_kind, self.bins)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -170,10 +170,11 @@ def represent_window(events, t_us: int, *, input_kind: str, dt_us: int, bins: in
     """The network input of the window centred at ``t_us``: float32 (C, H, W).
 
     ``input_kind`` is one of :data:`~evvpr.edges.registry.EVENT_INPUT_KINDS`: the event
-    image (C = 1), the polarity image (C = 2, OFF then ON) or the event tensor
-    (C = ``bins``) of :mod:`evvpr.represent`.
+    image (C = 1), the polarity image (C = 2, OFF then ON), the event tensor
+    (C = ``bins``) or the polarity tensor (C = 2 ``bins``, bin-major) of
+    :mod:`evvpr.represent`.
     """
-    from evvpr.represent import event_image, event_tensor, polarity_image
+    from evvpr.represent import event_image, event_tensor, polarity_image, polarity_tensor
 
     if input_kind == "event_image":
         return event_image(events, int(t_us), dt_us=dt_us)[None]
@@ -181,6 +182,9 @@ def represent_window(events, t_us: int, *, input_kind: str, dt_us: int, bins: in
         return polarity_image(events, int(t_us), dt_us=dt_us)
     if input_kind == "event_tensor":
         return event_tensor(events, int(t_us), dt_us=dt_us, bins=bins)
+    if input_kind == "polarity_tensor":
+        tensor = polarity_tensor(events, int(t_us), dt_us=dt_us, bins=bins)
+        return tensor.reshape(2 * bins, *tensor.shape[2:])
     raise ValueError(f"input_kind must be one of {EVENT_INPUT_KINDS}, found {input_kind!r}")
 
 

@@ -40,9 +40,10 @@ __all__ = [
 ]
 
 #: The event inputs a network can take: Ev-ReconNet's event image (N, 1, H, W), the
-#: polarity image (N, 2, H, W) or the event tensor (N, T, H, W), all float32
+#: polarity image (N, 2, H, W), the event tensor (N, T, H, W) or the polarity tensor
+#: (N, 2T, H, W: OFF and ON of bin 0, then of bin 1, ...), all float32
 #: (:func:`evvpr.edges.data.represent_window`).
-EVENT_INPUT_KINDS = ("event_image", "polarity_image", "event_tensor")
+EVENT_INPUT_KINDS = ("event_image", "polarity_image", "event_tensor", "polarity_tensor")
 #: What a reconstructor takes: an event input, or intensity frames (N, H, W) uint8.
 INPUT_KINDS = (*EVENT_INPUT_KINDS, "aps")
 

@@ -36,7 +36,9 @@ Presentation (:func:`simulate`): the ``T`` bins of an event tensor are normalise
 ``steps_per_bin`` steps of ``dt``; nothing is reset between bins. Each presented
 bin holds that bin's events (``presentation = "bins"``) or the running mean of the
 bins so far (``"cumulative"``: the input accumulates the window's events, and the
-last bin is what the CNN sees). The output
+last bin is what the CNN sees). A bin has as many channels as the first layer takes:
+one for the event tensor, two (OFF, ON) for the polarity tensor of a network
+converted from a CNN on polarity images. The output
 (the final convolution's logit) goes through the output synapse of
 ``SNNConfig.readout`` (:class:`~evvpr.snn.run.Readout`); the default rule is the
 mean of the synapse output over every step of a bin, and the inference's logit is
@@ -384,6 +386,11 @@ class Network:
     def neuron_ops(self) -> tuple[Neurons, ...]:
         return tuple(op for op in self.program if isinstance(op, Neurons))
 
+    @property
+    def in_channels(self) -> int:
+        """Channels of each input bin: those the first layer takes (2 for polarity tensors)."""
+        return _in_channels(self)
+
     def with_config(self, **changes: Any) -> Network:
         """The same weights under a changed :class:`SNNConfig`."""
         return replace(self, config=replace(self.config, **changes))
@@ -611,14 +618,17 @@ def _activations(net, x):
 
 
 def prepare_input(net: Network | SNNConfig, tensor, *, stats=None) -> jax.Array:
-    """Event tensors as the network is presented them: ``(T, N, H, W, 1)`` float32.
+    """Event tensors as the network is presented them: ``(T, N, H, W, C)`` float32.
 
     Parameters
     ----------
     net
-        The network (or its config): number of bins and ``input_norm``.
-    tensor : (N, T, H, W) or (T, H, W) array
-        Event tensors (:func:`evvpr.represent.event_tensor`).
+        The network (or its config, for networks of one input channel): number of
+        bins, input channels ``C`` per bin (those of its first layer) and ``input_norm``.
+    tensor : (N, T C, H, W) or (T C, H, W) array
+        Event tensors: :func:`evvpr.represent.event_tensor` (``C = 1``), or
+        :func:`evvpr.represent.polarity_tensor` with the channels of each bin
+        together (``C = 2``: OFF and ON of bin 0, then of bin 1, ...).
     stats : (N, 2) array, optional
         ``input_norm = "standardize"`` only: the mean and standard deviation of each
         tensor's bin sum to use instead of those of ``tensor`` (:func:`input_stats` of
@@ -627,12 +637,11 @@ def prepare_input(net: Network | SNNConfig, tensor, *, stats=None) -> jax.Array:
     Raises
     ------
     TensorShapeError
-        If the rank is wrong or the number of bins is not the network's ``bins``.
+        If the rank is wrong or the number of bins times channels is not the network's.
     """
-    config = net.config if isinstance(net, Network) else net
-    x = _check_tensor(config, tensor)
+    config, x = _check_tensor(net, tensor)
     if config.input_norm == "standardize":
-        stats = input_stats(config, x) if stats is None else jnp.asarray(stats, jnp.float32).reshape(-1, 2)
+        stats = _stats(x) if stats is None else jnp.asarray(stats, jnp.float32).reshape(-1, 2)
         if stats.shape[0] != x.shape[0]:
             raise TensorShapeError(f"stats has {stats.shape[0]} rows for {x.shape[0]} tensors")
     if config.presentation == "cumulative":
@@ -642,46 +651,50 @@ def prepare_input(net: Network | SNNConfig, tensor, *, stats=None) -> jax.Array:
     return _standardised(x, stats)
 
 
-def _check_tensor(config: SNNConfig, tensor) -> jax.Array:
+def _check_tensor(net: Network | SNNConfig, tensor) -> tuple[SNNConfig, jax.Array]:
+    """The config and the tensors as ``(N, T, C, H, W)`` float32."""
+    config, channels = (net.config, _in_channels(net)) if isinstance(net, Network) else (net, 1)
     x = jnp.asarray(tensor)
     if x.ndim == 3:
         x = x[None]
     if x.ndim != 4:
         raise TensorShapeError(f"expected event tensors of shape (N, T, H, W) or (T, H, W), found {tuple(x.shape)}")
-    if x.shape[1] != config.bins:
+    if x.shape[1] != config.bins * channels:
+        per_bin = f" x {channels} channels" if channels > 1 else ""
         raise TensorShapeError(
-            f"the network takes event tensors of T = {config.bins} bins, found {x.shape[1]} (shape {tuple(x.shape)})"
+            f"the network takes event tensors of T = {config.bins} bins{per_bin}, found {x.shape[1]} "
+            f"(shape {tuple(x.shape)})"
         )
-    return x.astype(jnp.float32)
+    return config, x.astype(jnp.float32).reshape(x.shape[0], config.bins, channels, *x.shape[2:])
 
 
 def input_stats(net: Network | SNNConfig, tensor) -> jax.Array:
-    """Mean and standard deviation of each tensor's bin sum ``S = sum_i b_i``: ``(N, 2)``."""
-    config = net.config if isinstance(net, Network) else net
-    return _stats(_check_tensor(config, tensor))
+    """Mean and standard deviation of each tensor's bin sum ``S = sum_i b_i`` (over its
+    pixels and channels): ``(N, 2)``."""
+    return _stats(_check_tensor(net, tensor)[1])
 
 
 @jax.jit
 def _stats(x):
     total = x.sum(axis=1)
-    return jnp.stack([total.mean(axis=(1, 2)), total.std(axis=(1, 2))], axis=1)
+    return jnp.stack([total.mean(axis=(1, 2, 3)), total.std(axis=(1, 2, 3))], axis=1)
 
 
 @jax.jit
 def _running_mean(x):
-    return jnp.cumsum(x, axis=1) / jnp.arange(1, x.shape[1] + 1, dtype=x.dtype)[None, :, None, None]
+    return jnp.cumsum(x, axis=1) / jnp.arange(1, x.shape[1] + 1, dtype=x.dtype)[None, :, None, None, None]
 
 
 @jax.jit
 def _standardised(x, stats):
-    mean, std = stats[:, 0, None, None, None], stats[:, 1, None, None, None]
+    mean, std = stats[:, 0, None, None, None, None], stats[:, 1, None, None, None, None]
     x = jnp.where(std > 0, (x.shape[1] * x - mean) / jnp.where(std > 0, std, 1), 0.0)
-    return jnp.transpose(x, (1, 0, 2, 3))[..., None]
+    return jnp.transpose(x, (1, 0, 3, 4, 2))
 
 
 @functools.partial(jax.jit, static_argnames=("scale",))
 def _scaled(x, scale):
-    return jnp.transpose(x * scale, (1, 0, 2, 3))[..., None]
+    return jnp.transpose(x * scale, (1, 0, 3, 4, 2))
 
 
 def _spiking_rate_grad(model: NeuronModel, rate_model: NeuronModel, dt: float):
@@ -826,7 +839,7 @@ def init_state(net: Network, shape: tuple[int, int, int], *, key: jax.Array | No
 
 @functools.partial(jax.jit, static_argnames=("shape", "mode"))
 def _init_state(net, key, shape, mode):
-    x = jax.ShapeDtypeStruct((*shape, 1), jnp.float32)
+    x = jax.ShapeDtypeStruct((*shape, _in_channels(net)), jnp.float32)
     shapes = jax.eval_shape(_activations.__wrapped__, net, x)
     model = net.config.model if mode != "rate" else NEURONS.get(net.config.model.rate_model)
     ops = net.neuron_ops
@@ -879,8 +892,9 @@ def simulate(net: Network, tensor, *, key: jax.Array | None = None, mode: str = 
     ----------
     net
         The network.
-    tensor : (N, T, H, W) or (T, H, W) array
-        Event tensors; with ``prepared=True`` already :func:`prepare_input`'s output.
+    tensor : (N, T C, H, W) or (T C, H, W) array
+        Event tensors (:func:`prepare_input`); with ``prepared=True`` already
+        :func:`prepare_input`'s output.
     key
         JAX key of the initial voltages (uniform in [0, 1)); None starts them at 0.
     mode
@@ -895,7 +909,7 @@ def simulate(net: Network, tensor, *, key: jax.Array | None = None, mode: str = 
     remat
         Recompute steps in the backward pass (training memory).
     prepared
-        ``tensor`` is already :func:`prepare_input`'s output ``(T, N, H, W, 1)``.
+        ``tensor`` is already :func:`prepare_input`'s output ``(T, N, H, W, C)``.
     unroll
         Straight-line time loop (:func:`evvpr.snn.run.run`): faster gradients on CPU.
 
@@ -903,11 +917,6 @@ def simulate(net: Network, tensor, *, key: jax.Array | None = None, mode: str = 
     -------
     SimResult
     """
-    if _in_channels(net) != 1:
-        raise TensorShapeError(
-            f"the network's first layer takes {_in_channels(net)} channels; bins are presented one at a time, "
-            "so it must take 1 (convert a CNN trained on single-channel event images)"
-        )
     x = tensor if prepared else prepare_input(net, tensor)
     k = net.config.steps_per_bin if steps_per_bin is None else int(steps_per_bin)
     cell = make_cell(net.program, net.config, mode, count, remat)

@@ -2,7 +2,8 @@
 
 :func:`register` adds ``evreconnet-s`` to :data:`evvpr.edges.registry.RECONSTRUCTORS`
 (importing this module calls it; it does nothing if the name is there already).
-The entry takes event tensors ``(N, T, H, W)`` and returns edge probabilities from
+The entry takes event tensors ``(N, T, H, W)`` (polarity tensors ``(N, 2T, H, W)``
+for a network converted from a CNN on polarity images) and returns edge probabilities from
 the spiking network (:func:`evvpr.snn.network.predict`), with the initial voltages
 drawn from ``seed``. Its default weights are the checkpoint
 ``evvpr/edges/weights/evreconnet_s`` (:func:`evvpr.snn.train.save_network` format),
@@ -52,8 +53,6 @@ class SNNReconstructor:
         The checkpoint's JSON document.
     """
 
-    input_kind = "event_tensor"
-
     def __init__(self, net, *, name: str = NAME, dt_us: int = 100_000, bins: int | None = None,
                  batch_size: int = 1, seed: int = 0, mode: str = "spiking", steps_per_bin: int | None = None,
                  metadata: dict[str, Any] | None = None) -> None:
@@ -73,6 +72,11 @@ class SNNReconstructor:
         self.seed = int(seed)
         self.mode = mode
         self.metadata = dict(metadata or {})
+
+    @property
+    def input_kind(self) -> str:
+        """``"event_tensor"``, or ``"polarity_tensor"`` for a network whose bins have two channels."""
+        return "polarity_tensor" if self.net.in_channels == 2 else "event_tensor"
 
     @property
     def settings(self) -> dict[str, Any]:

@@ -516,8 +516,9 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
     ----------
     net : evvpr.snn.network.Network
         Start point, e.g. :func:`converters.convert` of the CNN.
-    inputs : (N, T, H, W) float32
-        Event tensors (T must be ``net.config.bins``).
+    inputs : (N, T C, H, W) float32
+        Event tensors (T must be ``net.config.bins``, C ``net.in_channels``; see
+        :func:`~evvpr.snn.network.prepare_input`).
     targets : (N, H, W)
         Edge maps, nonzero on an edge.
     config
@@ -551,8 +552,9 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
     check_finite(net)
     inputs = np.asarray(inputs, np.float32)
     targets = (np.asarray(targets) > 0).astype(np.float32)
-    if inputs.ndim != 4 or inputs.shape[1] != net.config.bins:
-        raise TensorShapeError(f"expected event tensors (N, {net.config.bins}, H, W), found {inputs.shape}")
+    depth = net.config.bins * net.in_channels  # channels of each bin together (polarity tensors: OFF, ON)
+    if inputs.ndim != 4 or inputs.shape[1] != depth:
+        raise TensorShapeError(f"expected event tensors (N, {depth}, H, W), found {inputs.shape}")
     if targets.shape != (inputs.shape[0], *inputs.shape[2:]):
         raise TensorShapeError(f"targets {targets.shape} do not match inputs {inputs.shape}: expected (N, H, W)")
     validate = val_inputs is not None and len(val_inputs) > 0

@@ -18,7 +18,7 @@ import time
 import tomllib
 
 
-from run import HERE, ROOT, places, recordings, world  # the experiment's helpers
+from run import HERE, ROOT, input_kinds, places, recordings, world  # the experiment's helpers
 
 #: (presentation, bin duration s, steps per bin): the grid, the shipped setting among it.
 GRID = (
@@ -48,8 +48,10 @@ def main() -> None:
     cfg = tomllib.loads((HERE / "config.toml").read_text())
     d, c = cfg["data"], cfg["convert"]
     roots = [(HERE / p).resolve() for p in cfg["worlds"]]
-    tensor_cfg = PairsConfig(target="edges", input_kind="event_tensor", dt_us=d["dt_us"], bins=d["bins"])
-    image_cfg = PairsConfig(target="edges", input_kind="event_image", dt_us=d["dt_us"])
+    cnn = load_checkpoint((HERE / cfg["cnn"]).resolve()).model.eval()
+    image_kind, tensor_kind = input_kinds(cnn)
+    tensor_cfg = PairsConfig(target="edges", input_kind=tensor_kind, dt_us=d["dt_us"], bins=d["bins"])
+    image_cfg = PairsConfig(target="edges", input_kind=image_kind, dt_us=d["dt_us"])
     sets = {}
     # 3 and 2 places per traverse keep the grid of presentations (presentation.json) affordable
     for name, seed, per in (("validation", d["val_seed"], 3), ("held_out", d["test_seed"], 2)):
@@ -57,7 +59,6 @@ def main() -> None:
         tensors = build_pairs(files, tensor_cfg)
         pick = places(tensors, per)
         sets[name] = (tensors.subset(pick), build_pairs(files, image_cfg).subset(pick))
-    cnn = load_checkpoint((HERE / cfg["cnn"]).resolve()).model.eval()
     torch.set_num_threads(1)
     rows = [{"model": "evreconnet-c", **{name: evaluate_pairs(cnn, img, batch_size=2)["score"]
                                          for name, (_, img) in sets.items()}}]

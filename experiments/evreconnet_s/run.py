@@ -87,6 +87,14 @@ def load_cnn(path: Path, train_files: list[Path], work: Path):
                           "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch}
 
 
+def input_kinds(cnn) -> tuple[str, str]:
+    """The CNN's input kind and the SNN's: the event image and tensor, or for a CNN of
+    two input channels the polarity image and tensor (OFF and ON apart)."""
+    if cnn.config.in_channels == 2:
+        return "polarity_image", "polarity_tensor"
+    return "event_image", "event_tensor"
+
+
 def places(pairs, per_traverse: int) -> np.ndarray:
     """Indices of ``per_traverse`` places spread evenly over each traverse of ``pairs``."""
     out = []
@@ -143,16 +151,17 @@ def main() -> None:
 
     # ------------------------------------------------------------ data and CNN
     t0 = time.perf_counter()
-    tensor_cfg = PairsConfig(target="edges", input_kind="event_tensor", dt_us=d["dt_us"], bins=d["bins"])
+    cnn, cnn_info = load_cnn((base / cfg["cnn"]).resolve(), train_files, work)
+    cnn.eval()
+    image_kind, tensor_kind = input_kinds(cnn)
+    tensor_cfg = PairsConfig(target="edges", input_kind=tensor_kind, dt_us=d["dt_us"], bins=d["bins"])
     train = build_pairs(train_files, tensor_cfg)
     test_all = build_pairs(test_files, tensor_cfg)
     pick = places(test_all, d["test_places"])
     test = test_all.subset(pick)
     val = build_pairs(recordings(world(d["val_seed"], roots)), tensor_cfg) if "val_seed" in d else None
-    test_img = build_pairs(test_files, replace(tensor_cfg, input_kind="event_image")).subset(pick)
+    test_img = build_pairs(test_files, replace(tensor_cfg, input_kind=image_kind)).subset(pick)
     assert np.array_equal(test.t_us, test_img.t_us)
-    cnn, cnn_info = load_cnn((base / cfg["cnn"]).resolve(), train_files, work)
-    cnn.eval()
     timings["data_s"] = time.perf_counter() - t0
     print(f"{len(train)} training pairs, {len(test)} held-out pairs", flush=True)
 
@@ -259,7 +268,7 @@ def main() -> None:
     # ------------------------------------------------------------------- save
     checkpoint_doc = {
         "name": "evreconnet-s",
-        "input": {"kind": "event_tensor", "dt_us": d["dt_us"], "bins": d["bins"]},
+        "input": {"kind": tensor_kind, "dt_us": d["dt_us"], "bins": d["bins"]},
         "source": cnn_info,
         "conversion": convert_cfg.to_dict(),
         "training": {**trained[best_mode]["config"], "history": trained[best_mode]["history"],

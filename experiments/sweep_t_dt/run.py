@@ -66,13 +66,15 @@ def register_settings(bins: list[int], dt_us: int, steps_per_bin: int | None) ->
 
     name = f"evreconnet-c-dt{ms}ms"
     if name not in RECONSTRUCTORS:
-        RECONSTRUCTORS.register(ReconstructorSpec(name, f"Ev-ReconNet-C, window +-{ms} ms", "event_image", c_load))
+        RECONSTRUCTORS.register(ReconstructorSpec(name, f"Ev-ReconNet-C, window +-{ms} ms",
+                                                  RECONSTRUCTORS.get("evreconnet-c").input_kind, c_load))
     out[name] = {"model": "evreconnet-c", "T": None, "dt_s": dt_us / 1e6}
     for T in bins:
         name = f"evreconnet-s-T{T}-dt{ms}ms"
         if name not in RECONSTRUCTORS:
             RECONSTRUCTORS.register(ReconstructorSpec(
-                name, f"Ev-ReconNet-S, T = {T} bins of the window +-{ms} ms", "event_tensor", s_load(int(T))))
+                name, f"Ev-ReconNet-S, T = {T} bins of the window +-{ms} ms",
+                RECONSTRUCTORS.get("evreconnet-s").input_kind, s_load(int(T))))
         out[name] = {"model": "evreconnet-s", "T": int(T), "dt_s": dt_us / 1e6}
     return out
 

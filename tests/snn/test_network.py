@@ -94,6 +94,37 @@ def test_cumulative_presentation_ends_with_the_count_image(small_net):
         small_net.with_config(presentation="sum")
 
 
+def test_a_polarity_network_is_presented_off_and_on_and_ends_with_the_polarity_image():
+    from evvpr.events import SensorSize
+    from evvpr.represent import polarity_image, polarity_tensor
+    from evvpr.snn.reconstruct import SNNReconstructor
+
+    from ..conftest import make_events
+
+    cnn = build_unet(UNetConfig(widths=(4, 8), in_channels=2), seed=1).eval()
+    net = convert(cnn, ConvertConfig(bins=3, steps_per_bin=4, presentation="cumulative", synapse_tau=0.0,
+                                     readout=Readout(0.0, "last")))
+    assert net.in_channels == 2
+    events = make_events(4000, SensorSize(12, 10), rate_hz=2e5, seed=4)  # 20 ms
+    t, dt = 10_000, 9_000
+    tensor = polarity_tensor(events, t, dt_us=dt, bins=3)  # (T, 2, H, W)
+    flat = tensor.reshape(1, 6, 12, 10)  # OFF, ON of bin 0, then of bin 1, ...
+    x = np.asarray(prepare_input(net, flat))  # (T, N, H, W, C)
+    assert x.shape == (3, 1, 12, 10, 2)
+    image = polarity_image(events, t, dt_us=dt)
+    np.testing.assert_allclose(np.transpose(x[-1, 0], (2, 0, 1)), image, atol=1e-5)  # what the CNN sees
+    total = tensor[:2].sum(axis=0) * 3 / 2  # bin 1: the first two bins, at the window's scale
+    full = tensor.sum(axis=0)
+    np.testing.assert_allclose(np.transpose(x[1, 0], (2, 0, 1)), (total - full.mean()) / full.std(), atol=1e-5)
+    res = simulate(net, flat, mode="rate")
+    with torch.no_grad():
+        expected = cnn(torch.from_numpy(image[None])).numpy()
+    np.testing.assert_allclose(np.asarray(res.outputs[-1]), expected, atol=1e-5)
+    assert SNNReconstructor(net, dt_us=dt).input_kind == "polarity_tensor"
+    with pytest.raises(TensorShapeError, match="T = 3 bins x 2 channels, found 3"):
+        simulate(net, tensor.sum(axis=1)[None])
+
+
 def test_spiking_output_approaches_rate_output():
     # from 8 steps per bin on, the outputs have left their start-up transient (experiments/evreconnet_s
     # writes the whole curve): the spiking readout's error against the rate twin falls with more steps
