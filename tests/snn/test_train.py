@@ -107,6 +107,19 @@ def test_losses_against_torch(net):
         FitConfig(ms_ssim_weight=1.0, crop=(64, 64))
 
 
+def test_a_network_of_two_channels_per_bin_trains_on_polarity_tensors(tmp_path):
+    torch.manual_seed(1)
+    model = nn.Sequential(nn.Conv2d(2, 4, 3, padding=1), nn.ReLU(), nn.Conv2d(4, 1, 1))
+    polar = convert(model.eval(), ConvertConfig(bins=2, steps_per_bin=2))
+    x, y = _data(bins=4)  # (N, 2 bins x 2 channels, H, W)
+    res = fit(polar, x, y, FIT, out_dir=tmp_path)
+    losses = [h["train_loss"] for h in res.history]
+    assert losses[-1] < losses[0]
+    assert load_network(res.checkpoints["last"])[0].in_channels == 2
+    with pytest.raises(TensorShapeError, match=r"\(N, 4, H, W\)"):
+        fit(polar, x[:, :2], y, FIT)
+
+
 def test_wrong_bins_raise(net):
     x, y = _data(bins=3)
     with pytest.raises(TensorShapeError, match=r"\(N, 2, H, W\)"):
