@@ -3,8 +3,9 @@
 Each entry is a frozen :class:`ReconstructorSpec`; its ``load`` returns an object
 following the :class:`Reconstructor` protocol. Built in:
 
-- ``evreconnet-c``: Ev-ReconNet-C (:mod:`evvpr.edges.unet`) on the event image,
-  with the checkpoint shipped in ``evvpr/edges/weights/`` (trained by
+- ``evreconnet-c``: Ev-ReconNet-C (:mod:`evvpr.edges.unet`) on the polarity image
+  (:func:`evvpr.represent.polarity_image`), with the checkpoint shipped in
+  ``evvpr/edges/weights/`` (trained by
   ``experiments/train_evreconnet_c``);
 - ``canny-aps``: Canny on the APS frame, the frame-camera baseline;
 - ``evreconnet-s``: the spiking network of :mod:`evvpr.snn.reconstruct`, listed
@@ -280,8 +281,8 @@ def _register_builtins() -> None:
     RECONSTRUCTORS.register(
         ReconstructorSpec(
             "evreconnet-c",
-            "Ev-ReconNet-C: U-Net on the event image (|ON - OFF| counts, standardised)",
-            "event_image",
+            "Ev-ReconNet-C: U-Net on the polarity image (OFF and ON counts, standardised)",
+            "polarity_image",
             _load_unet,
             "evvpr/edges/weights/evreconnet_c (trained on the synthetic world)",
         )
@@ -301,8 +302,8 @@ def _register_builtins() -> None:
         RECONSTRUCTORS.register(
             ReconstructorSpec(
                 "evreconnet-s",
-                "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the event tensor (T bins)",
-                "event_tensor",
+                "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the polarity tensor (T bins)",
+                "polarity_tensor",
                 "evvpr.snn.reconstruct:load_snn_reconstructor",
                 "evvpr/edges/weights/evreconnet_s (converted from evreconnet-c, retrained on the synthetic world)",
             )

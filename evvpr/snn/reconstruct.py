@@ -139,8 +139,8 @@ def register() -> None:
     RECONSTRUCTORS.register(
         ReconstructorSpec(
             NAME,
-            "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the event tensor (T bins)",
-            "event_tensor",
+            "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the polarity tensor (T bins)",
+            "polarity_tensor",
             load_snn_reconstructor,
             "evvpr/edges/weights/evreconnet_s (converted from evreconnet-c, retrained on the synthetic world)",
         )

@@ -7,11 +7,12 @@ Straight line, with ``config.toml`` beside this file:
 2. the CNN: the ``evreconnet-c`` checkpoint (or, if there is none, a small CNN
    trained here briefly, which the results then say);
 3. conversion (:func:`converters.convert`) and the rate-network parity against torch;
-4. retraining on event tensors of the training world in each mode of
-   ``[train] modes`` (:func:`evvpr.snn.train.fit`), starting from the CNN's weights;
+4. retraining on event tensors (polarity tensors for a CNN on polarity images) of
+   the training world in each mode of ``[train] modes`` (:func:`evvpr.snn.train.fit`),
+   starting from the CNN's weights;
 5. MS-SSIM on the held-out world (``test_places`` places of each of its traverses; S - C per pair):
-   evreconnet-c on the event image, the converted-but-not-retrained SNN, and every
-   retrained SNN, all spiking on the event tensor (Tables IV and V);
+   evreconnet-c on its image, the converted-but-not-retrained SNN, and every
+   retrained SNN, all spiking on the tensor (Tables IV and V);
 6. the error of the spiking readout against its rate twin as steps per bin grow
    (``curve.csv``);
 7. energy per inference (Table VI): evreconnet-c on cpu and gpu, evreconnet-s on
@@ -178,7 +179,8 @@ def main() -> None:
     # ----------------------------------------------------------------- scores
     t0 = time.perf_counter()
     c_scores = evaluate_pairs(cnn, test_img, batch_size=2)
-    results_ms = {"evreconnet-c (event image)": c_scores}
+    c_key = f"evreconnet-c ({image_kind.replace('_', ' ')})"
+    results_ms = {c_key: c_scores}
     s0 = evaluate(net0, test.inputs, test.targets)
     results_ms["evreconnet-s converted, not retrained"] = s0
     results_ms["evreconnet-s converted, rate twin"] = evaluate(net0, test.inputs, test.targets, mode="rate")
@@ -279,10 +281,10 @@ def main() -> None:
     save_network(work / f"evreconnet_s{args.tag}", best, config=checkpoint_doc)
     if args.ship:
         save_network(ROOT / "evvpr" / "edges" / "weights" / "evreconnet_s", best, config=checkpoint_doc)
-    c_ms = results_ms["evreconnet-c (event image)"]["score"]
+    c_ms = results_ms[c_key]["score"]
     s_ms = results_ms[f"evreconnet-s retrained ({best_mode})"]["score"]
     diff = (np.asarray(results_ms[f"evreconnet-s retrained ({best_mode})"]["per_pair"])
-            - np.asarray(results_ms["evreconnet-c (event image)"]["per_pair"]))
+            - np.asarray(results_ms[c_key]["per_pair"]))
     paired = {"mean": float(diff.mean()), "standard_error": float(diff.std(ddof=1) / np.sqrt(diff.size)),
               "pairs_s_above_c": int((diff > 0).sum()), "pairs": int(diff.size)}
     print(f"S - C per held-out pair: {paired['mean']:+.4f} +- {paired['standard_error']:.4f} (standard error), "

@@ -3,8 +3,9 @@
 Straight line: build five tiny synthetic worlds (seeds 1-3 train, 4 validates, 5 is
 the held-out test world), train with ``config.toml``, copy the best checkpoint to
 ``evvpr/edges/weights/evreconnet_c`` (with ``--ship``), then reconstruct the edges of
-every traverse of the test world with ``evreconnet-c`` and ``canny-aps`` through
-:func:`evvpr.edges.data.reconstruct_recording` (what ``evvpr edges`` runs) and score
+every traverse of the test world with ``evreconnet-c`` (also flip-averaged) and
+``canny-aps`` through :func:`evvpr.edges.data.reconstruct_recording` (what
+``evvpr edges`` runs) and score
 them against the world's ground-truth edges with MS-SSIM (Table IV of the paper).
 Results go to ``results.json`` beside this file.
 
@@ -31,23 +32,31 @@ WORK = ROOT / "out" / "train_evreconnet_c"
 TRAIN_SEEDS, VAL_SEED, TEST_SEED = (1, 2, 3), 4, 5
 
 #: Departures from ``config.toml`` measured in the README (``--variant NAME``): section -> fields.
+#: All but the polarity variants were measured on the event image, the input before
+#: polarity images, and keep it.
+_EVENT_IMAGE = {"input_kind": "event_image"}  # |ON - OFF| counts, standardised
+_POLARITY = {"input_kind": "polarity_image"}  # OFF and ON counts apart (config.toml's input)
 _FULL_FRAMES = {"crop": None, "batch_size": 3}  # whole frames, about the pixels of 8 crops
 _WIDTHS12 = {"widths": (12, 24, 48, 96)}
 _WIDTHS16 = {"widths": (16, 32, 64, 128)}
 _TENSOR6 = {"input_kind": "event_tensor", "bins": 6}
 VARIANTS = {
-    "window15": {"data": {"dt_us": 15_000}},
-    "window10": {"data": {"dt_us": 10_000}},
+    "event-image": {"data": _EVENT_IMAGE},  # the recipe of the checkpoint shipped before
+    "window15": {"data": {**_EVENT_IMAGE, "dt_us": 15_000}},
+    "window10": {"data": {**_EVENT_IMAGE, "dt_us": 10_000}},
     "tensor6": {"data": _TENSOR6},
     "tensor10": {"data": {**_TENSOR6, "bins": 10}},
-    "full-frames": {"train": _FULL_FRAMES},
-    "widths12": {"model": _WIDTHS12},
-    "full-frames-widths12": {"train": _FULL_FRAMES, "model": _WIDTHS12},
+    "full-frames": {"train": _FULL_FRAMES, "data": _EVENT_IMAGE},
+    "widths12": {"model": _WIDTHS12, "data": _EVENT_IMAGE},
+    "full-frames-widths12": {"train": _FULL_FRAMES, "model": _WIDTHS12, "data": _EVENT_IMAGE},
     "full-frames-tensor6": {"train": _FULL_FRAMES, "data": _TENSOR6},
-    "full-frames-widths16": {"train": _FULL_FRAMES, "model": _WIDTHS16},
-    "full-frames-widths12-80epochs": {"train": {**_FULL_FRAMES, "epochs": 80}, "model": _WIDTHS12},
+    "full-frames-widths16": {"train": _FULL_FRAMES, "model": _WIDTHS16, "data": _EVENT_IMAGE},
+    "full-frames-widths12-80epochs": {"train": {**_FULL_FRAMES, "epochs": 80}, "model": _WIDTHS12,
+                                      "data": _EVENT_IMAGE},
+    "polarity": {"data": _POLARITY},  # config.toml itself: the shipped checkpoint's run
+    "full-frames-widths16-polarity": {"train": _FULL_FRAMES, "model": _WIDTHS16, "data": _POLARITY},
     # the training worlds driven again at these mean speeds (m/s; the worlds' default is 10) and added
-    "speeds5-20": {"speeds": (5.0, 20.0)},
+    "speeds5-20": {"speeds": (5.0, 20.0), "data": _EVENT_IMAGE},
 }
 
 
@@ -111,14 +120,15 @@ def variant_config(path: Path, name: str):
                    train_files=config.train_files + tuple(extra), **change.get("train", {}))
 
 
-def score_world(folder: Path, model) -> dict:
+def score_world(folder: Path, model, flipped) -> dict:
+    """Table IV on one world: ``model``, the same model flip-averaged, and canny-aps."""
     from evvpr.pipeline import edge_scores
 
-    rows = edge_scores(folder, {"evreconnet-c": model, "canny-aps": "canny-aps"}, WORK / f"edges_{folder.name}")
+    names = ("evreconnet-c", "evreconnet-c-flip", "canny-aps")
+    rows = edge_scores(folder, dict(zip(names, (model, flipped, "canny-aps"))), WORK / f"edges_{folder.name}")
     for name, row in rows.items():
-        print(f"{name:10s} evreconnet-c {row['evreconnet-c']:.3f}  canny-aps {row['canny-aps']:.3f}", flush=True)
-    means = {name: float(np.mean([r[name] for r in rows.values()])) for name in ("evreconnet-c", "canny-aps")}
-    return {"per_traverse": rows, "mean": means}
+        print(f"{name:10s} " + "  ".join(f"{m} {row[m]:.3f}" for m in names), flush=True)
+    return {"per_traverse": rows, "mean": {m: float(np.mean([r[m] for r in rows.values()])) for m in names}}
 
 
 def machine() -> dict:
@@ -179,13 +189,12 @@ def main() -> None:
                 command="uv run python experiments/train_evreconnet_c/run.py --ship",
             )
             print(f"shipped {best}", flush=True)
-        model = load_reconstructor(best)
     else:
-        model = load_reconstructor("evreconnet-c")
-    validation = score_world(folders[VAL_SEED], model)
-    scores = score_world(folders[TEST_SEED], model)
-    print(f"mean over conditions: evreconnet-c {scores['mean']['evreconnet-c']:.3f}, "
-          f"canny-aps {scores['mean']['canny-aps']:.3f}")
+        best = "evreconnet-c"
+    model, flipped = load_reconstructor(best), load_reconstructor(best, flip_average=True)
+    validation = score_world(folders[VAL_SEED], model, flipped)
+    scores = score_world(folders[TEST_SEED], model, flipped)
+    print("mean over conditions: " + ", ".join(f"{m} {v:.3f}" for m, v in scores["mean"].items()))
     out = {
         "command": "uv run python experiments/train_evreconnet_c/run.py" + (" --ship" if args.ship else "")
         + (" --skip-train" if args.skip_train else "")

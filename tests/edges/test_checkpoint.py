@@ -152,19 +152,20 @@ def test_shipped_evreconnet_c_loads_by_name():
 
     assert checkpoint_paths(SHIPPED_WEIGHTS)[0].stat().st_size < 4 * 2**20  # "a few MB" at most
     recon = load_reconstructor("evreconnet-c")
-    assert recon.model.config == UNetConfig()
+    assert recon.model.config == UNetConfig(in_channels=2)
     config = read_checkpoint_config(SHIPPED_WEIGHTS)
     # the window it was trained on: t +- 30 ms, the span of events the synthetic worlds simulate
-    assert recon.settings["dt_us"] == config["input"]["dt_us"] == 30_000 and recon.input_kind == "event_image"
+    assert recon.settings["dt_us"] == config["input"]["dt_us"] == 30_000 and recon.input_kind == "polarity_image"
     assert config["command"].startswith("uv run python experiments/train_evreconnet_c/run.py")
     assert not config["has_training_state"]
-    out = recon(np.zeros((1, 1, 260, 346), np.float32))
+    out = recon(np.zeros((1, 2, 260, 346), np.float32))
     assert out.shape == (1, 260, 346) and 0 <= out.min() <= out.max() <= 1
 
 
 def test_registry_names_and_unknown_names():
     assert {"evreconnet-c", "canny-aps"} <= set(RECONSTRUCTORS.names())
     assert RECONSTRUCTORS.get("canny-aps").input_kind == "aps"
-    assert RECONSTRUCTORS.get("evreconnet-c").input_kind == "event_image"
+    assert RECONSTRUCTORS.get("evreconnet-c").input_kind == load_reconstructor("evreconnet-c").input_kind
+    assert RECONSTRUCTORS.get("evreconnet-s").input_kind == load_reconstructor("evreconnet-s").input_kind
     with pytest.raises(RegistryError, match="unknown edge reconstructor .e2vid.; available: .*evreconnet-c.*canny-aps"):
         load_reconstructor("e2vid")
