@@ -1,18 +1,19 @@
 """Edge images per second at 346x260 on CPU: Ev-ReconNet-C and the Canny baseline.
 
-Same input for every method in one run: an Ev-ReconNet event image (346x260,
-standardised |ON - OFF| counts) of ``--events`` random events in its 0.2 s window,
+Same input for every method in one run: the input of the shipped ``evreconnet-c``
+(346x260; its polarity image, OFF and ON counts standardised) of ``--events`` random
+events in a 0.2 s window,
 and a uint8 intensity frame of the same size (a smoothed random scene). Measured,
 on one core (torch, OpenCV and numba single-threaded, the process pinned to one
 CPU):
 
-- ``evreconnet-c`` (default widths 8, 16, 32, 64; random weights, which do not
-  change the speed), batch 1 and batch ``--batch``: eager torch in inference mode,
+- ``evreconnet-c`` (the shipped architecture, widths 8, 16, 32, 64 and two input
+  channels; random weights, which do not change the speed), batch 1 and batch ``--batch``: eager torch in inference mode,
   the eager model in channels-last memory layout, TorchScript (traced and frozen)
   and ``torch.compile`` (inductor; skipped with the reason when it fails). Every
   variant's output is checked against eager before timing;
-- end to end for one image: event image from the events (evvpr.represent) plus the
-  eager network;
+- end to end for one image: the network's input from the events (evvpr.represent) plus
+  the eager network;
 - ``canny-aps`` (scikit-image Canny, evvpr's definition) and its peer, OpenCV's
   ``cv2.Canny`` on the same frame (a different detector implementation; its speed
   is what a user choosing OpenCV would get).
@@ -74,7 +75,8 @@ def main() -> None:
     from evvpr.edges.canny import CannyAps
     from evvpr.edges.unet import build_unet, count_parameters, macs
     from evvpr.events import Events, SensorSize
-    from evvpr.represent import event_image
+    from evvpr.edges.data import represent_window
+    from evvpr.edges.registry import UNetReconstructor, load_reconstructor
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -83,11 +85,17 @@ def main() -> None:
     n = args.events
     t = np.sort(rng.integers(900_000, 1_100_000, n))
     events = Events.from_arrays(t, rng.integers(0, WIDTH, n), rng.integers(0, HEIGHT, n), rng.integers(0, 2, n), size)
-    image = event_image(events, 1_000_000)
+    shipped = load_reconstructor("evreconnet-c")
+    arch, kind = shipped.model.config, shipped.input_kind
+
+    def network_input():
+        return represent_window(events, 1_000_000, input_kind=kind, dt_us=100_000, bins=shipped.bins)
+
+    image = network_input()
     frame = cv2.GaussianBlur((rng.random((HEIGHT, WIDTH)) * 255).astype(np.uint8), (0, 0), 3)
 
-    model = build_unet(seed=0).eval()
-    x1 = torch.from_numpy(image)[None, None].contiguous()
+    model = build_unet(arch, seed=0).eval()
+    x1 = torch.from_numpy(image)[None].contiguous()
     xb = x1.repeat(args.batch, 1, 1, 1)
     results: dict[str, dict] = {}
 
@@ -109,7 +117,7 @@ def main() -> None:
         record("evreconnet-c eager, batch 1", lambda: eager(x1), 1)
         record(f"evreconnet-c eager, batch {args.batch}", lambda: eager(xb), args.batch)
 
-        model_cl = build_unet(seed=0).eval().to(memory_format=torch.channels_last)
+        model_cl = build_unet(arch, seed=0).eval().to(memory_format=torch.channels_last)
         x1_cl, xb_cl = x1.to(memory_format=torch.channels_last), xb.to(memory_format=torch.channels_last)
         torch.testing.assert_close(model_cl(x1_cl), reference_1, rtol=1e-4, atol=1e-4)
 
@@ -154,11 +162,13 @@ def main() -> None:
             print(f"torch.compile {compile_note}")
 
     def end_to_end():
-        img = event_image(events, 1_000_000)
+        img = network_input()
         with torch.inference_mode():
-            return torch.sigmoid(model(torch.from_numpy(img)[None, None]))
+            return torch.sigmoid(model(torch.from_numpy(img)[None]))
 
-    record("event image + evreconnet-c eager, batch 1", end_to_end, 1)
+    record(f"{kind.replace('_', ' ')} + evreconnet-c eager, batch 1", end_to_end, 1)
+    flipped = UNetReconstructor(build_unet(arch, seed=0), flip_average=True)  # channels-last inside
+    record("evreconnet-c flip-averaged (evvpr edges --flip-average), batch 1", lambda: flipped(image[None]), 1)
 
     canny = CannyAps()
     frames_b = np.repeat(frame[None], args.batch, axis=0)
@@ -187,7 +197,7 @@ def main() -> None:
                 "width": WIDTH,
                 "events_in_window": n,
                 "batch": args.batch,
-                "model": {"widths": [8, 16, 32, 64], "parameters": count_parameters(model),
+                "model": {**arch.to_dict(), "input_kind": kind, "parameters": count_parameters(model),
                           "macs_per_image": macs(model.config, HEIGHT, WIDTH)},
             },
             "repeat": args.repeat,
