@@ -230,7 +230,7 @@ class ExportReport:
 # ==================================================================== ONNX
 
 
-def to_onnx(model, path: str | os.PathLike[str], *, example_shape: Sequence[int] = (1, 1, 260, 346),
+def to_onnx(model, path: str | os.PathLike[str], *, example_shape: Sequence[int] | None = None,
             dynamic: bool = True, overwrite: bool = False) -> Path:
     """Write a torch CNN as an ONNX file, atomically.
 
@@ -257,7 +257,8 @@ def to_onnx(model, path: str | os.PathLike[str], *, example_shape: Sequence[int]
     path
         The ``.onnx`` file to write; its folder must exist.
     example_shape
-        ``(N, C, H, W)`` of the example input the exporter traces with.
+        ``(N, C, H, W)`` of the example input the exporter traces with (default
+        ``(1, C, 260, 346)``, ``C`` the model's ``config.in_channels`` or 1).
     dynamic
         Make batch, height and width dynamic (named ``batch``, ``height``, ``width``
         in the file); False fixes them to ``example_shape``.
@@ -288,9 +289,11 @@ def to_onnx(model, path: str | os.PathLike[str], *, example_shape: Sequence[int]
 
     if not isinstance(model, torch.nn.Module):
         raise TypeError(f"to_onnx takes a torch.nn.Module, found {type(model).__name__}")
-    shape = _example_shape(example_shape)
     config = getattr(model, "config", None)
     channels = getattr(config, "in_channels", None)
+    if example_shape is None:
+        example_shape = (1, channels if isinstance(channels, int) else 1, 260, 346)
+    shape = _example_shape(example_shape)
     if isinstance(channels, int) and shape[1] != channels:
         raise ExportError(f"example_shape {shape} has {shape[1]} channel(s); the model takes {channels}")
     for name, tensor in [*model.named_parameters(), *model.named_buffers()]:

@@ -61,12 +61,13 @@ def test_onnx_runs_at_every_size_as_torch(shipped_onnx):
     def dims(info):
         return [d.dim_param or d.dim_value for d in info.type.tensor_type.shape.dim]
 
-    assert dims(proto.graph.input[0]) == ["batch", 1, "height", "width"]
+    channels = model.config.in_channels  # the shipped network's input (2: the polarity image)
+    assert dims(proto.graph.input[0]) == ["batch", channels, "height", "width"]
     assert dims(proto.graph.output[0]) == ["batch", 1, "height", "width"]
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["image"]
     for i, (h, w) in enumerate([(260, 346), (180, 240), (480, 640)]):
-        x = _images((2 if i == 1 else 1, 1, h, w), seed=i)
+        x = _images((2 if i == 1 else 1, channels, h, w), seed=i)
         (out,) = session.run(None, {"image": x})
         assert out.shape == (x.shape[0], 1, h, w)
         np.testing.assert_allclose(out, _torch(model, x), rtol=0, atol=1e-4)
@@ -280,7 +281,7 @@ def test_unet_strict_names_every_op_nir_cannot_express(unet_net):
 
 def test_unet_partial_export(unet_net, tmp_path):
     export = to_nir(unet_net, strict=False, image_size=(30, 40))
-    assert not export.complete and export.input_shape == (1, 32, 48)
+    assert not export.complete and export.input_shape == (unet_net.in_channels, 32, 48)
     assert {u.kind for u in export.unsupported} == UNET_OPS_NIR_CANNOT | {"PadTo", "CropTo"}
     assert set(export.graph.nodes) == {"input", "encoder.0.conv", "encoder.0.relu", "encoder.0.relu.synapse",
                                        "output.encoder.0.relu"}
