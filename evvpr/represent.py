@@ -398,7 +398,11 @@ def event_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bins:
         float32, shape (T, H, W), values in [0, 255].
     """
     t0, t1 = window_bounds(t_us, dt_us)
-    counts = time_bin_counts(events, t0_us=t0, t1_us=t1, bins=bins)
+    return _peak_to_255(time_bin_counts(events, t0_us=t0, t1_us=t1, bins=bins))
+
+
+def _peak_to_255(counts: np.ndarray) -> np.ndarray:
+    """Counts divided by their maximum and multiplied by 255, float32; zeros stay zeros."""
     peak = int(counts.max()) if counts.size else 0
     if peak == 0:
         return np.zeros(counts.shape, np.float32)
@@ -426,12 +430,8 @@ def polarity_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bi
     t0, t1 = window_bounds(t_us, dt_us)
     window = _select(events, t0, t1)
     on = window.p > 0
-    counts = np.stack([time_bin_counts(window[~on], t0_us=t0, t1_us=t1, bins=bins),
-                       time_bin_counts(window[on], t0_us=t0, t1_us=t1, bins=bins)], axis=1)
-    peak = int(counts.max()) if counts.size else 0
-    if peak == 0:
-        return np.zeros(counts.shape, np.float32)
-    return (counts * 255.0 / peak).astype(np.float32)
+    return _peak_to_255(np.stack([time_bin_counts(window[~on], t0_us=t0, t1_us=t1, bins=bins),
+                                  time_bin_counts(window[on], t0_us=t0, t1_us=t1, bins=bins)], axis=1))
 
 
 # =================================================== other representations
