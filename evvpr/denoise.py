@@ -34,11 +34,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-import numba
 import numpy as np
 
 from evvpr.errors import EventFormatError, SensorSizeError
 from evvpr.events import Events, SensorSize
+from evvpr.jit import njit
 
 __all__ = [
     "DenoiseConfig",
@@ -96,7 +96,7 @@ class Filtered(NamedTuple):
 
 
 # =================================================================== kernels
-_jit = numba.njit(cache=True, nogil=True, boundscheck=False)
+_jit = njit(boundscheck=False)  # compiled on first use: importing this module stays cheap
 
 
 @_jit

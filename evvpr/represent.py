@@ -47,11 +47,11 @@ import operator
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from evvpr.errors import SensorSizeError
 from evvpr.events import Events, SensorSize
+from evvpr.jit import njit
 from evvpr.registry import Registry
 
 __all__ = [
@@ -146,7 +146,7 @@ def _raise_outside(events: Events, bad: int) -> None:
 # =================================================================== kernels
 # Each kernel returns -1, or the index of the first event outside the sensor (the
 # loop checks the bounds itself, so invalid coordinates never write out of range).
-_jit = numba.njit(cache=True, nogil=True, boundscheck=False)
+_jit = njit(boundscheck=False)  # compiled on first use: importing this module stays cheap
 
 
 @_jit

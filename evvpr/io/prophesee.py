@@ -50,10 +50,9 @@ Registered formats: ``evt2``, ``evt3`` (by header sniffing), ``raw`` (any
 
 from __future__ import annotations
 
-import functools
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,6 +62,7 @@ from evvpr.errors import EventFormatError, SensorSizeError
 from evvpr.events import Events, SensorSize
 from evvpr.io.formats import FORMATS, FormatSpec
 from evvpr.io.source import Chunk, Source, Triggers
+from evvpr.jit import njit
 
 __all__ = [
     "PropheseeHeader",
@@ -215,7 +215,8 @@ def read_header(path: str | os.PathLike[str]) -> PropheseeHeader:
 
 
 # ================================================================== kernels
-# Pure-python bodies, compiled with numba on first use (numba stays out of imports).
+# Compiled by numba on their first call (evvpr.jit: numba stays out of imports).
+@njit
 def _evt2_kernel(words, start, state, width, height, t0, out_t, out_x, out_y, out_p, trig_t, trig_s):
     t, t_high, t_offset, t_raw = state[0], state[1], state[2], state[3]
     cap = out_t.shape[0]
@@ -270,6 +271,7 @@ def _evt2_kernel(words, start, state, width, height, t0, out_t, out_x, out_y, ou
     return i, n, nt, err, err_value
 
 
+@njit
 def _evt3_kernel(words, start, state, width, height, t0, out_t, out_x, out_y, out_p, trig_t, trig_s):
     t, overflows, msb, lsb = state[0], state[1], state[2], state[3]
     x, y, pol, seen = state[4], state[5], state[6], state[7]
@@ -369,6 +371,7 @@ def _evt3_kernel(words, start, state, width, height, t0, out_t, out_x, out_y, ou
     return i, n, nt, err, err_value
 
 
+@njit
 def _dat_kernel(words, start, state, width, height, t0, out_t, out_x, out_y, out_p, version):
     t, offset = state[0], state[1]
     cap = out_t.shape[0]
@@ -414,20 +417,13 @@ def _dat_kernel(words, start, state, width, height, t0, out_t, out_x, out_y, out
     return i, n, 0, err, err_value
 
 
-@functools.cache
-def _jit(name: str):
-    import numba
-
-    return numba.njit(cache=True, nogil=True)(globals()[name])
-
-
 # ================================================================= decoders
 class _Decoder:
     """Shared driver: feeds words to a kernel, carrying its state between calls."""
 
     word_dtype: np.dtype
     kind: str
-    _kernel_name: str
+    _kernel: Callable
     _state_size: int
     _events_per_word: int
 
@@ -482,7 +478,7 @@ class _Decoder:
             At the first event outside :attr:`size`, with its byte offset.
         """
         words = self._as_words(data)
-        kernel = _jit(self._kernel_name)
+        kernel = self._kernel
         n_words = self._n_records(words)
         start = 0
         while start < n_words:
@@ -535,7 +531,7 @@ class Evt2Decoder(_Decoder):
 
     word_dtype = np.dtype(np.uint32)
     kind = "evt2"
-    _kernel_name = "_evt2_kernel"
+    _kernel = staticmethod(_evt2_kernel)
     _state_size = 4
     _events_per_word = 1
     _record_bytes = 4
@@ -546,7 +542,7 @@ class Evt3Decoder(_Decoder):
 
     word_dtype = np.dtype(np.uint16)
     kind = "evt3"
-    _kernel_name = "_evt3_kernel"
+    _kernel = staticmethod(_evt3_kernel)
     _state_size = 8
     _events_per_word = 12
     _record_bytes = 2
@@ -563,7 +559,7 @@ class DatDecoder(_Decoder):
 
     word_dtype = np.dtype(np.uint32)
     kind = "dat"
-    _kernel_name = "_dat_kernel"
+    _kernel = staticmethod(_dat_kernel)
     _state_size = 2
     _events_per_word = 1
     _record_bytes = 8

@@ -59,6 +59,7 @@ from evvpr.errors import EventFormatError, EventOrderError, PolarityError, Senso
 from evvpr.events import Events, SensorSize
 from evvpr.io.formats import FORMATS, FormatSpec
 from evvpr.io.source import Chunk, Source
+from evvpr.jit import njit
 
 __all__ = ["TIME_UNITS", "open_text", "open_numpy", "parse_columns"]
 
@@ -260,18 +261,7 @@ def _parse_rows_py(buf, fields, exp, mant, frac, t_out, x_out, y_out, p_out):  #
     return row, 0, i
 
 
-_KERNEL = None
-
-
-def _parse_rows(*args):
-    """:func:`_parse_rows_py` compiled by numba (imported and compiled, or loaded from
-    numba's cache, on first use, so that importing this module stays cheap)."""
-    global _KERNEL
-    if _KERNEL is None:
-        import numba
-
-        _KERNEL = numba.njit(cache=True, nogil=True)(_parse_rows_py)
-    return _KERNEL(*args)
+_parse_rows = njit(_parse_rows_py)  # compiled on first use: importing this module stays cheap
 
 
 # ------------------------------------------------------------ shared decoding
