@@ -1,8 +1,9 @@
 """Ev-ReconNet-S inference time per edge image at 346x260, T = 10 bins, on one CPU core.
 
-Same input for every method in one run: an event tensor of 10 bins at 346x260
-(Poisson counts scaled to [0, 255], as :func:`evvpr.represent.event_tensor` makes
-them), normalised once by :func:`evvpr.snn.network.prepare_input`. Measured:
+Same input for every method in one run: a tensor of 10 bins at 346x260 with the
+network's channels per bin (two, OFF and ON, for the shipped polarity network; Poisson
+counts scaled to [0, 255], as :func:`evvpr.represent.polarity_tensor` makes them),
+normalised once by :func:`evvpr.snn.network.prepare_input`. Measured:
 
 - ``jax_snn``: the converted network (``evreconnet-c`` weights, or random weights
   of the same architecture when no checkpoint is shipped; weights do not change the
@@ -126,13 +127,13 @@ def snntorch_network(net, model):
         return {k: (torch.zeros(v), torch.zeros(v)) for k, v in shapes.items()}
 
     def simulate(bins, steps_per_bin, grad=False):
-        """bins (T, 1, 1, H, W) torch; returns the readout logit of the last bin (mean over its steps)."""
+        """bins (T, 1, C, H, W) torch; returns the readout logit of the last bin (mean over its steps)."""
         with torch.set_grad_enabled(grad):
             state = init(bins[0])
-            readout = torch.zeros_like(bins[0])
+            readout = torch.zeros(())  # takes the output's shape (1, 1, H, W) at the first step
             ra = float(np.exp(-cfg.dt / cfg.readout.tau))
             for x in bins:
-                acc = torch.zeros_like(x)
+                acc = 0.0
                 for _ in range(steps_per_bin):
                     y = step(x, state)
                     readout = ra * readout + (1 - ra) * y
@@ -202,16 +203,16 @@ def main() -> None:
     net = convert(model, ConvertConfig(bins=args.bins, steps_per_bin=args.steps))
     h, w = 260, 346
     rng = np.random.default_rng(0)
-    counts = rng.poisson(0.3, (1, args.bins, h, w)).astype(np.float32)
-    tensor = counts * (255.0 / counts.max())
-    x = prepare_input(net, tensor)  # (T, 1, H, W, 1)
+    counts = rng.poisson(0.3, (1, args.bins * net.in_channels, h, w)).astype(np.float32)
+    tensor = counts * (255.0 / counts.max())  # bin-major, the network's channels per bin
+    x = prepare_input(net, tensor)  # (T, 1, H, W, C)
     x.block_until_ready()
     steps = args.bins * args.steps
 
     def jax_run():
         return simulate(net, x, key=None, prepared=True).logits.block_until_ready()
 
-    bins_t = torch.from_numpy(np.transpose(np.asarray(x), (0, 1, 4, 2, 3)).copy())  # (T, 1, 1, H, W)
+    bins_t = torch.from_numpy(np.transpose(np.asarray(x), (0, 1, 4, 2, 3)).copy())  # (T, 1, C, H, W)
     image = bins_t.mean(dim=0)
     snnt = snntorch_network(net, model)
 
