@@ -34,11 +34,13 @@ is a linear op with weights ``1 / k^2`` that a chip can fold into the next layer
 Presentation (:func:`simulate`): the ``T`` bins of an event tensor are normalised
 (:func:`prepare_input`) and presented one after another, each held for
 ``steps_per_bin`` steps of ``dt``; nothing is reset between bins. Each presented
-bin holds that bin's events (``presentation = "bins"``) or the running mean of the
+bin holds that bin's events (``presentation = "bins"``), the running mean of the
 bins so far (``"cumulative"``: the input accumulates the window's events, and the
-last bin is what the CNN sees). A bin has as many channels as the first layer takes:
-one for the event tensor, two (OFF, ON) for the polarity tensor of a network
-converted from a CNN on polarity images. The output
+last bin is what the CNN sees), or the CNN's own input in every bin (``"static"``:
+NengoDL's way of presenting an image for ``T`` steps; the network then takes any
+input the CNN takes, a stacked tensor of several time bins included). A bin has as
+many channels as the first layer takes: one for the event tensor, two (OFF, ON) for
+the polarity tensor of a network converted from a CNN on polarity images. The output
 (the final convolution's logit) goes through the output synapse of
 ``SNNConfig.readout`` (:class:`~evvpr.snn.run.Readout`); the default rule is the
 mean of the synapse output over every step of a bin, and the inference's logit is
@@ -102,7 +104,7 @@ __all__ = [
 ]
 
 _DN = ("NHWC", "HWIO", "NHWC")
-PRESENTATIONS = ("bins", "cumulative")
+PRESENTATIONS = ("bins", "cumulative", "static")
 """What each presented bin holds (:attr:`SNNConfig.presentation`)."""
 MODES = ("spiking", "rate", "surrogate")
 """Simulation modes: spiking neurons; their rate models; spiking forward with the rate derivative backward."""
@@ -264,7 +266,10 @@ class SNNConfig:
         alone; ``"cumulative"``, the running mean ``(b_0 + ... + b_i) / (i + 1)`` of
         the bins so far, before ``input_norm``, so the input holds every event seen
         since the window opened and the last bin shows the whole window at the
-        CNN's scale (the standardised event-count image under ``"standardize"``).
+        CNN's scale (the standardised event-count image under ``"standardize"``);
+        ``"static"``, the network's input ``(C, H, W)``, the CNN's, in every bin (so
+        ``"standardize"`` standardises it over its pixels and channels, and
+        ``"scale"`` with ``input_scale = 1`` presents it as it is).
     max_rate
         Firing rate, Hz, that the rate scaling aims at (recorded; the scales are in
         the network).
@@ -390,6 +395,12 @@ class Network:
     def in_channels(self) -> int:
         """Channels of each input bin: those the first layer takes (2 for polarity tensors)."""
         return _in_channels(self)
+
+    @property
+    def tensor_channels(self) -> int:
+        """Channels of the tensors the network takes: ``bins x in_channels``, or
+        ``in_channels`` (the CNN's input) under ``presentation = "static"``."""
+        return self.in_channels * (1 if self.config.presentation == "static" else self.config.bins)
 
     def with_config(self, **changes: Any) -> Network:
         """The same weights under a changed :class:`SNNConfig`."""
@@ -628,7 +639,8 @@ def prepare_input(net: Network | SNNConfig, tensor, *, stats=None) -> jax.Array:
     tensor : (N, T C, H, W) or (T C, H, W) array
         Event tensors: :func:`evvpr.represent.event_tensor` (``C = 1``), or
         :func:`evvpr.represent.polarity_tensor` with the channels of each bin
-        together (``C = 2``: OFF and ON of bin 0, then of bin 1, ...).
+        together (``C = 2``: OFF and ON of bin 0, then of bin 1, ...). Under
+        ``presentation = "static"``, ``(N, C, H, W)``: the CNN's input, shown in each of the ``T`` bins.
     stats : (N, 2) array, optional
         ``input_norm = "standardize"`` only: the mean and standard deviation of each
         tensor's bin sum to use instead of those of ``tensor`` (:func:`input_stats` of
@@ -659,6 +671,12 @@ def _check_tensor(net: Network | SNNConfig, tensor) -> tuple[SNNConfig, jax.Arra
         x = x[None]
     if x.ndim != 4:
         raise TensorShapeError(f"expected event tensors of shape (N, T, H, W) or (T, H, W), found {tuple(x.shape)}")
+    if config.presentation == "static":
+        if x.shape[1] != channels:
+            raise TensorShapeError(f"the network is shown its CNN's input of {channels} channel(s) in every bin, "
+                                   f"found {x.shape[1]} (shape {tuple(x.shape)})")
+        x = x.astype(jnp.float32)[:, None]
+        return config, jnp.broadcast_to(x, (x.shape[0], config.bins, *x.shape[2:]))
     if x.shape[1] != config.bins * channels:
         per_bin = f" x {channels} channels" if channels > 1 else ""
         raise TensorShapeError(

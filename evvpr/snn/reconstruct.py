@@ -39,6 +39,11 @@ class SNNReconstructor:
         Name recorded with outputs.
     dt_us, bins
         Event-tensor window half-width (microseconds) and bins the network was trained with.
+    input_kind
+        What the network is shown (:data:`~evvpr.edges.registry.EVENT_INPUT_KINDS`);
+        None: the event tensor, or the polarity tensor for two channels per bin. A
+        network under ``presentation = "static"`` takes its CNN's input: its kind and
+        ``bins`` (the time bins of a stacked tensor, not the presented bins) are required.
     batch_size
         Tensors simulated together.
     seed
@@ -54,8 +59,10 @@ class SNNReconstructor:
     """
 
     def __init__(self, net, *, name: str = NAME, dt_us: int = 100_000, bins: int | None = None,
-                 batch_size: int = 1, seed: int = 0, mode: str = "spiking", steps_per_bin: int | None = None,
-                 metadata: dict[str, Any] | None = None) -> None:
+                 input_kind: str | None = None, batch_size: int = 1, seed: int = 0, mode: str = "spiking",
+                 steps_per_bin: int | None = None, metadata: dict[str, Any] | None = None) -> None:
+        from evvpr.edges.registry import EVENT_INPUT_KINDS
+
         if mode not in ("spiking", "rate"):
             raise ValueError(f"mode must be 'spiking' or 'rate', found {mode!r}")
         if steps_per_bin is not None:
@@ -65,18 +72,22 @@ class SNNReconstructor:
         self.net = net
         self.name = name
         self.dt_us = int(dt_us)
+        static = net.config.presentation == "static"
+        if static and (input_kind is None or bins is None):
+            raise ValueError("a network under presentation = 'static' takes its CNN's input: "
+                             "give its input_kind and bins")
+        if input_kind is None:
+            input_kind = "polarity_tensor" if net.in_channels == 2 else "event_tensor"
+        if input_kind not in EVENT_INPUT_KINDS:
+            raise ValueError(f"input_kind must be one of {EVENT_INPUT_KINDS}, found {input_kind!r}")
+        self.input_kind = input_kind
         self.bins = int(net.config.bins if bins is None else bins)
-        if self.bins != net.config.bins:
+        if not static and self.bins != net.config.bins:
             raise ValueError(f"bins = {self.bins} but the network takes {net.config.bins}")
         self.batch_size = int(batch_size)
         self.seed = int(seed)
         self.mode = mode
         self.metadata = dict(metadata or {})
-
-    @property
-    def input_kind(self) -> str:
-        """``"event_tensor"``, or ``"polarity_tensor"`` for a network whose bins have two channels."""
-        return "polarity_tensor" if self.net.in_channels == 2 else "event_tensor"
 
     @property
     def settings(self) -> dict[str, Any]:
@@ -93,7 +104,7 @@ class SNNReconstructor:
     def with_steps_per_bin(self, steps_per_bin: int) -> SNNReconstructor:
         """The same reconstructor simulated with ``steps_per_bin`` steps per bin."""
         return SNNReconstructor(self.net, name=self.name, dt_us=self.dt_us, bins=self.bins,
-                                batch_size=self.batch_size, seed=self.seed, mode=self.mode,
+                                input_kind=self.input_kind, batch_size=self.batch_size, seed=self.seed, mode=self.mode,
                                 steps_per_bin=steps_per_bin, metadata=self.metadata)
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
@@ -129,6 +140,7 @@ def load_snn_reconstructor(weights: str | os.PathLike[str] | None = None, *, nam
         )
     net, document = load_network(path)
     source = document.get("input", {})
+    options = {"input_kind": source.get("kind"), "bins": source.get("bins"), **options}
     return SNNReconstructor(net, name=name, dt_us=source.get("dt_us", 100_000), metadata=document, **options)
 
 

@@ -517,8 +517,9 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
     net : evvpr.snn.network.Network
         Start point, e.g. :func:`converters.convert` of the CNN.
     inputs : (N, T C, H, W) float32
-        Event tensors (T must be ``net.config.bins``, C ``net.in_channels``; see
-        :func:`~evvpr.snn.network.prepare_input`).
+        Event tensors (T must be ``net.config.bins``, C ``net.in_channels``; under
+        ``presentation = "static"`` the CNN's inputs, ``(N, C, H, W)``; see
+        :func:`~evvpr.snn.network.prepare_input` and ``net.tensor_channels``).
     targets : (N, H, W)
         Edge maps, nonzero on an edge.
     config
@@ -552,7 +553,7 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
     check_finite(net)
     inputs = np.asarray(inputs, np.float32)
     targets = (np.asarray(targets) > 0).astype(np.float32)
-    depth = net.config.bins * net.in_channels  # channels of each bin together (polarity tensors: OFF, ON)
+    depth = net.tensor_channels  # the channels of each bin together (polarity tensors: OFF, ON)
     if inputs.ndim != 4 or inputs.shape[1] != depth:
         raise TensorShapeError(f"expected event tensors (N, {depth}, H, W), found {inputs.shape}")
     if targets.shape != (inputs.shape[0], *inputs.shape[2:]):

@@ -74,7 +74,7 @@ def load_cnn(path: Path, train_files: list[Path], work: Path):
         training = ckpt.config.get("training", {})
         return ckpt.model, {"source": os.path.relpath(path, ROOT), "trained_here": False,
                             "sha256": ckpt.config.get("sha256"), "epochs": training.get("epochs"),
-                            "best_epoch": training.get("best_epoch")}
+                            "best_epoch": training.get("best_epoch"), "input": ckpt.config.get("input", {})}
     from evvpr.edges.data import PairsConfig
     from evvpr.edges.train import TrainConfig, train_edges
     from evvpr.edges.unet import UNetConfig
@@ -88,12 +88,18 @@ def load_cnn(path: Path, train_files: list[Path], work: Path):
                           "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch}
 
 
-def input_kinds(cnn) -> tuple[str, str]:
-    """The CNN's input kind and the SNN's: the event image and tensor, or for a CNN of
-    two input channels the polarity image and tensor (OFF and ON apart)."""
+def input_kinds(cnn, cnn_info: dict, presentation: str, bins: int) -> tuple[tuple[str, int], tuple[str, int]]:
+    """The CNN's input and the SNN's, each ``(kind, bins)``: under the ``"static"``
+    presentation both are the CNN's own input; otherwise the event image and the event
+    tensor of ``bins`` bins, or for a CNN of two input channels the polarity image and
+    tensor (OFF and ON apart)."""
+    if presentation == "static":
+        own = cnn_info.get("input", {})
+        image = (own.get("kind", "event_image"), int(own.get("bins", bins)))
+        return image, image
     if cnn.config.in_channels == 2:
-        return "polarity_image", "polarity_tensor"
-    return "event_image", "event_tensor"
+        return ("polarity_image", bins), ("polarity_tensor", bins)
+    return ("event_image", bins), ("event_tensor", bins)
 
 
 def places(pairs, per_traverse: int) -> np.ndarray:
@@ -154,14 +160,15 @@ def main() -> None:
     t0 = time.perf_counter()
     cnn, cnn_info = load_cnn((base / cfg["cnn"]).resolve(), train_files, work)
     cnn.eval()
-    image_kind, tensor_kind = input_kinds(cnn)
-    tensor_cfg = PairsConfig(target="edges", input_kind=tensor_kind, dt_us=d["dt_us"], bins=d["bins"])
+    (image_kind, image_bins), (tensor_kind, tensor_bins) = input_kinds(cnn, cnn_info, c.get("presentation", "bins"),
+                                                                       d["bins"])
+    tensor_cfg = PairsConfig(target="edges", input_kind=tensor_kind, dt_us=d["dt_us"], bins=tensor_bins)
     train = build_pairs(train_files, tensor_cfg)
     test_all = build_pairs(test_files, tensor_cfg)
     pick = places(test_all, d["test_places"])
     test = test_all.subset(pick)
     val = build_pairs(recordings(world(d["val_seed"], roots)), tensor_cfg) if "val_seed" in d else None
-    test_img = build_pairs(test_files, replace(tensor_cfg, input_kind=image_kind)).subset(pick)
+    test_img = build_pairs(test_files, replace(tensor_cfg, input_kind=image_kind, bins=image_bins)).subset(pick)
     assert np.array_equal(test.t_us, test_img.t_us)
     timings["data_s"] = time.perf_counter() - t0
     print(f"{len(train)} training pairs, {len(test)} held-out pairs", flush=True)
@@ -169,7 +176,9 @@ def main() -> None:
     # ------------------------------------------------------------- conversion
     convert_cfg = ConvertConfig(neuron=c["neuron"], synapse_tau=c["synapse_tau"], max_rate=c["max_rate"],
                                 steps_per_bin=c["steps_per_bin"], dt=c.get("dt", 0.001), bins=d["bins"], pool=c["pool"],
-                                presentation=c.get("presentation", "bins"), readout=Readout(0.010, "mean"))
+                                presentation=c.get("presentation", "bins"), readout=Readout(0.010, "mean"),
+                                # "static" shows the CNN's input as it is; the others standardise the bins' sum
+                                input_norm="scale" if c.get("presentation") == "static" else "standardize")
     net0 = convert(cnn, convert_cfg)
     with torch.no_grad():
         ref = cnn(torch.from_numpy(test_img.inputs[:1])).numpy()
@@ -270,7 +279,7 @@ def main() -> None:
     # ------------------------------------------------------------------- save
     checkpoint_doc = {
         "name": "evreconnet-s",
-        "input": {"kind": tensor_kind, "dt_us": d["dt_us"], "bins": d["bins"]},
+        "input": {"kind": tensor_kind, "dt_us": d["dt_us"], "bins": tensor_bins},
         "source": cnn_info,
         "conversion": convert_cfg.to_dict(),
         "training": {**trained[best_mode]["config"], "history": trained[best_mode]["history"],

@@ -125,6 +125,40 @@ def test_a_polarity_network_is_presented_off_and_on_and_ends_with_the_polarity_i
         simulate(net, tensor.sum(axis=1)[None])
 
 
+def test_static_presentation_shows_the_cnn_input_of_a_stacked_tensor_in_every_bin():
+    from evvpr.edges.data import represent_window
+    from evvpr.events import SensorSize
+    from evvpr.snn.reconstruct import SNNReconstructor
+
+    from ..conftest import make_events
+
+    cnn = build_unet(UNetConfig(widths=(4, 8), in_channels=6), seed=1).eval()  # 3 bins x OFF/ON stacked
+    net = convert(cnn, ConvertConfig(bins=4, steps_per_bin=2, presentation="static", input_norm="scale",
+                                     synapse_tau=0.0, readout=Readout(0.0, "last")))
+    assert (net.in_channels, net.tensor_channels) == (6, 6)
+    events = make_events(4000, SensorSize(12, 10), rate_hz=2e5, seed=5)
+    image = represent_window(events, 10_000, input_kind="polarity_tensor", dt_us=9_000, bins=3)  # (6, H, W)
+    x = np.asarray(prepare_input(net, image[None]))  # (T, N, H, W, C): the same image in each of the 4 bins
+    assert x.shape == (4, 1, 12, 10, 6)
+    for i in range(4):
+        np.testing.assert_array_equal(np.transpose(x[i, 0], (2, 0, 1)), image)
+    res = simulate(net, image[None], mode="rate")
+    with torch.no_grad():
+        expected = cnn(torch.from_numpy(image[None])).numpy()
+    for i in range(4):
+        np.testing.assert_allclose(np.asarray(res.outputs[i]), expected, rtol=1e-5, atol=1e-4)  # inputs up to 255
+    standardised = np.asarray(prepare_input(net.with_config(input_norm="standardize"), image[None]))[0, 0]
+    np.testing.assert_allclose(np.transpose(standardised, (2, 0, 1)), (image - image.mean()) / image.std(),
+                               atol=1e-5)
+    recon = SNNReconstructor(net, dt_us=9_000, bins=3, input_kind="polarity_tensor")
+    assert (recon.input_kind, recon.bins) == ("polarity_tensor", 3)
+    assert recon(image[None]).shape == (1, 12, 10)
+    with pytest.raises(ValueError, match="give its input_kind and bins"):
+        SNNReconstructor(net, dt_us=9_000)
+    with pytest.raises(TensorShapeError, match="its CNN's input of 6 channel"):
+        prepare_input(net, np.concatenate([image, image])[None])
+
+
 def test_spiking_output_approaches_rate_output():
     # from 8 steps per bin on, the outputs have left their start-up transient (experiments/evreconnet_s
     # writes the whole curve): the spiking readout's error against the rate twin falls with more steps
