@@ -55,6 +55,9 @@ VARIANTS = {
                                       "data": _EVENT_IMAGE},
     "polarity": {"data": _POLARITY},  # config.toml itself: the shipped checkpoint's run
     "full-frames-widths16-polarity": {"train": _FULL_FRAMES, "model": _WIDTHS16, "data": _POLARITY},
+    "polarity-tensor6": {"data": {"input_kind": "polarity_tensor", "bins": 6}},  # 12 channels: bins x OFF/ON
+    # twenty more training worlds (seeds 6-25) beside seeds 1-3: 1242 pairs
+    "polarity-worlds23": {"seeds": tuple(range(6, 26)), "data": _POLARITY},
     # the training worlds driven again at these mean speeds (m/s; the worlds' default is 10) and added
     "speeds5-20": {"speeds": (5.0, 20.0), "data": _EVENT_IMAGE},
 }
@@ -111,11 +114,13 @@ def variant_config(path: Path, name: str):
     change = VARIANTS[name]
     pairs = replace(config.pairs, **change.get("data", {}))
     model = replace(config.model, **change.get("model", {}), in_channels=pairs.channels)
-    extra = []  # the training worlds driven at other speeds, their files in glob order as the config lists them
-    for speed in change.get("speeds", ()):
-        for folder in make_worlds(mean_speed_mps=speed, seeds=TRAIN_SEEDS).values():
-            manifest = Manifest.load(folder)
-            extra += sorted(os.fspath(manifest.file(t["name"])) for t in manifest.traverses)
+    extra = []  # further training worlds (other speeds, more seeds), their files in glob order as the config lists them
+    worlds = [make_worlds(mean_speed_mps=speed, seeds=TRAIN_SEEDS) for speed in change.get("speeds", ())]
+    if "seeds" in change:
+        worlds.append(make_worlds(seeds=change["seeds"]))
+    for folder in (folder for built in worlds for folder in built.values()):
+        manifest = Manifest.load(folder)
+        extra += sorted(os.fspath(manifest.file(t["name"])) for t in manifest.traverses)
     return replace(config, pairs=pairs, model=model, out_dir=os.fspath(WORK / f"variant_{name}"), resume=True,
                    train_files=config.train_files + tuple(extra), **change.get("train", {}))
 
