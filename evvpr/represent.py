@@ -643,6 +643,10 @@ def _tensor(e: Events, t: int, c: RepresentConfig) -> np.ndarray:
     return event_tensor(e, t, dt_us=c.dt_us, bins=c.bins)
 
 
+def _polarity_tensor(e: Events, t: int, c: RepresentConfig) -> np.ndarray:
+    return polarity_tensor(e, t, dt_us=c.dt_us, bins=c.bins)
+
+
 def _voxel(e: Events, t: int, c: RepresentConfig) -> np.ndarray:
     t0, t1 = window_bounds(t, c.dt_us)
     return voxel_grid_bilinear(e, bins=c.bins, t0_us=t0, t1_us=t1, normalize=c.voxel_normalize)
@@ -673,6 +677,10 @@ def _shape_bins(c: RepresentConfig, size: SensorSize) -> tuple[int, ...]:
 
 def _shape_two(c: RepresentConfig, size: SensorSize) -> tuple[int, ...]:
     return (2, *size.shape)
+
+
+def _shape_bins_two(c: RepresentConfig, size: SensorSize) -> tuple[int, ...]:
+    return (c.bins, 2, *size.shape)
 
 
 def _preview_channels(a: np.ndarray) -> np.ndarray:
@@ -713,6 +721,13 @@ for _spec in (
         _polarity_image,
         _shape_two,
         lambda a: _red_blue(a[1] - a.min(), a[0] - a.min()),
+    ),
+    RepresentationSpec(
+        "polarity-tensor",
+        "the event tensor with polarities apart: OFF and ON counts of T time bins, max scaled to 255 (T, 2, H, W)",
+        _polarity_tensor,
+        _shape_bins_two,
+        lambda a: _preview_channels(a.sum(axis=0)),
     ),
     RepresentationSpec(
         "timesurface",

@@ -35,7 +35,7 @@ from evvpr.represent import (
 from .conftest import make_events
 
 SMALL = SensorSize(5, 7)
-KINDS = ["image", "tensor", "voxel", "signed", "polarity", "polarity-image", "timesurface"]
+KINDS = ["image", "tensor", "voxel", "signed", "polarity", "polarity-image", "polarity-tensor", "timesurface"]
 
 
 # ------------------------------------------------------------------ helpers
@@ -195,6 +195,7 @@ def test_empty_and_outside_windows_give_zeros_of_the_documented_shape(kind, t):
         "signed": (6, 8),
         "polarity": (2, 6, 8),
         "polarity-image": (2, 6, 8),
+        "polarity-tensor": (4, 2, 6, 8),
         "timesurface": (2, 6, 8),
     }
     assert config.shape(size) == expected[kind]
@@ -275,6 +276,8 @@ def test_event_tensor_counts_match_tonic_to_frame(bins):
     counts = time_bin_counts(ev, t0_us=t0, t1_us=t1, bins=bins)
     np.testing.assert_array_equal(counts, frames.sum(axis=1))
     np.testing.assert_allclose(polarity_tensor(ev, t, dt_us=dt, bins=bins), frames * 255.0 / frames.max(), rtol=1e-6)
+    np.testing.assert_array_equal(represent(ev, t, RepresentConfig(kind="polarity-tensor", dt_us=dt, bins=bins)),
+                                  polarity_tensor(ev, t, dt_us=dt, bins=bins))
     np.testing.assert_allclose(
         event_tensor(ev, t, dt_us=dt, bins=bins), frames.sum(axis=1) * 255.0 / frames.sum(axis=1).max(), rtol=1e-6
     )
