@@ -3,8 +3,8 @@
 Each entry is a frozen :class:`ReconstructorSpec`; its ``load`` returns an object
 following the :class:`Reconstructor` protocol. Built in:
 
-- ``evreconnet-c``: Ev-ReconNet-C (:mod:`evvpr.edges.unet`) on the polarity image
-  (:func:`evvpr.represent.polarity_image`), with the checkpoint shipped in
+- ``evreconnet-c``: Ev-ReconNet-C (:mod:`evvpr.edges.unet`) on the polarity tensor
+  (:func:`evvpr.represent.polarity_tensor`, 6 bins stacked in 12 channels), with the checkpoint shipped in
   ``evvpr/edges/weights/`` (trained by
   ``experiments/train_evreconnet_c``);
 - ``canny-aps``: Canny on the APS frame, the frame-camera baseline;
@@ -281,8 +281,8 @@ def _register_builtins() -> None:
     RECONSTRUCTORS.register(
         ReconstructorSpec(
             "evreconnet-c",
-            "Ev-ReconNet-C: U-Net on the polarity image (OFF and ON counts, standardised)",
-            "polarity_image",
+            "Ev-ReconNet-C: U-Net on the polarity tensor (OFF and ON counts of 6 time bins)",
+            "polarity_tensor",
             _load_unet,
             "evvpr/edges/weights/evreconnet_c (trained on the synthetic world)",
         )

@@ -3,7 +3,9 @@
 :func:`register` adds ``evreconnet-s`` to :data:`evvpr.edges.registry.RECONSTRUCTORS`
 (importing this module calls it; it does nothing if the name is there already).
 The entry takes event tensors ``(N, T, H, W)`` (polarity tensors ``(N, 2T, H, W)``
-for a network converted from a CNN on polarity images) and returns edge probabilities from
+for a network converted from a CNN on polarity images; under the ``"static"``
+presentation the CNN's own input, for the shipped network its 6-bin polarity tensor
+``(N, 12, H, W)``) and returns edge probabilities from
 the spiking network (:func:`evvpr.snn.network.predict`), with the initial voltages
 drawn from ``seed``. Its default weights are the checkpoint
 ``evvpr/edges/weights/evreconnet_s`` (:func:`evvpr.snn.train.save_network` format),
@@ -151,7 +153,7 @@ def register() -> None:
     RECONSTRUCTORS.register(
         ReconstructorSpec(
             NAME,
-            "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the polarity tensor (T bins)",
+            "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the CNN's polarity tensor",
             "polarity_tensor",
             load_snn_reconstructor,
             "evvpr/edges/weights/evreconnet_s (converted from evreconnet-c, retrained on the synthetic world)",

@@ -33,9 +33,10 @@ TRAIN_SEEDS, VAL_SEED, TEST_SEED = (1, 2, 3), 4, 5
 
 #: Departures from ``config.toml`` measured in the README (``--variant NAME``): section -> fields.
 #: All but the polarity variants were measured on the event image, the input before
-#: polarity images, and keep it.
+#: polarity images and tensors, and keep it.
 _EVENT_IMAGE = {"input_kind": "event_image"}  # |ON - OFF| counts, standardised
-_POLARITY = {"input_kind": "polarity_image"}  # OFF and ON counts apart (config.toml's input)
+_POLARITY = {"input_kind": "polarity_image"}  # OFF and ON counts apart
+_POLARITY_TENSOR6 = {"input_kind": "polarity_tensor", "bins": 6}  # and 6 time bins: 12 channels (config.toml's)
 _FULL_FRAMES = {"crop": None, "batch_size": 3}  # whole frames, about the pixels of 8 crops
 _WIDTHS12 = {"widths": (12, 24, 48, 96)}
 _WIDTHS16 = {"widths": (16, 32, 64, 128)}
@@ -53,11 +54,11 @@ VARIANTS = {
     "full-frames-widths16": {"train": _FULL_FRAMES, "model": _WIDTHS16, "data": _EVENT_IMAGE},
     "full-frames-widths12-80epochs": {"train": {**_FULL_FRAMES, "epochs": 80}, "model": _WIDTHS12,
                                       "data": _EVENT_IMAGE},
-    "polarity": {"data": _POLARITY},  # config.toml itself: the shipped checkpoint's run
+    "polarity": {"data": _POLARITY},  # the checkpoint shipped before the polarity tensor
     "full-frames-widths16-polarity": {"train": _FULL_FRAMES, "model": _WIDTHS16, "data": _POLARITY},
-    "polarity-tensor6": {"data": {"input_kind": "polarity_tensor", "bins": 6}},  # 12 channels: bins x OFF/ON
     # twenty more training worlds (seeds 6-25) beside seeds 1-3: 1242 pairs
     "polarity-worlds23": {"seeds": tuple(range(6, 26)), "data": _POLARITY},
+    "polarity-tensor6": {"data": _POLARITY_TENSOR6},  # config.toml itself: the shipped checkpoint's run
     # the training worlds driven again at these mean speeds (m/s; the worlds' default is 10) and added
     "speeds5-20": {"speeds": (5.0, 20.0), "data": _EVENT_IMAGE},
 }

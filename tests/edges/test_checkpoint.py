@@ -152,13 +152,14 @@ def test_shipped_evreconnet_c_loads_by_name():
 
     assert checkpoint_paths(SHIPPED_WEIGHTS)[0].stat().st_size < 4 * 2**20  # "a few MB" at most
     recon = load_reconstructor("evreconnet-c")
-    assert recon.model.config == UNetConfig(in_channels=2)
+    assert recon.model.config == UNetConfig(in_channels=12)  # 6 time bins x OFF, ON
     config = read_checkpoint_config(SHIPPED_WEIGHTS)
     # the window it was trained on: t +- 30 ms, the span of events the synthetic worlds simulate
-    assert recon.settings["dt_us"] == config["input"]["dt_us"] == 30_000 and recon.input_kind == "polarity_image"
+    assert recon.settings["dt_us"] == config["input"]["dt_us"] == 30_000
+    assert (recon.input_kind, recon.bins) == ("polarity_tensor", 6)
     assert config["command"].startswith("uv run python experiments/train_evreconnet_c/run.py")
     assert not config["has_training_state"]
-    out = recon(np.zeros((1, 2, 260, 346), np.float32))
+    out = recon(np.zeros((1, 12, 260, 346), np.float32))
     assert out.shape == (1, 260, 346) and 0 <= out.min() <= out.max() <= 1
 
 
