@@ -7,6 +7,9 @@ Compared, on one core (the process is pinned to one CPU; numba runs single-threa
 - event image (|ON - OFF| standardised) and the T = 10 event tensor: evvpr (numba)
   against tonic's ``ToFrame``, a ``numpy.add.at`` baseline and a ``numpy.bincount``
   formulation on a flat int32 index;
+- the T = 10 polarity tensor (each bin's OFF and ON counts, the shipped
+  ``evreconnet-c``'s input kind): evvpr against tonic's ``ToFrame``, whose frames are
+  exactly its counts;
 - E2VID voxel grid (10 bins): evvpr against tonic's ``ToVoxelGrid`` and ``numpy.add.at``;
 - noise filters on a stream of the same size spread over 10 s (1 M events/s):
   evvpr's hot-pixel removal, refractory filter and background-activity filter, and
@@ -55,7 +58,7 @@ from evvpr.denoise import (
     remove_hot_pixels,
 )
 from evvpr.events import Events, SensorSize
-from evvpr.represent import event_image, event_tensor, time_bin_counts, voxel_grid_bilinear
+from evvpr.represent import event_image, event_tensor, polarity_tensor, time_bin_counts, voxel_grid_bilinear
 
 SIZE = SensorSize(260, 346)
 DT_US = 100_000
@@ -181,6 +184,9 @@ def main() -> None:
     def tonic_tensor():
         return scale255(frame_tensor(structured).sum(axis=1))
 
+    def tonic_polarity_tensor():
+        return scale255(frame_tensor(structured))
+
     # same results before timing
     reference_image = event_image(ev, T_US, dt_us=DT_US)
     reference_tensor = event_tensor(ev, T_US, dt_us=DT_US, bins=BINS)
@@ -188,6 +194,7 @@ def main() -> None:
         np.testing.assert_allclose(other, reference_image, rtol=1e-5, atol=1e-5)
     for other in (tonic_tensor(), tensor_add_at(ev, t0, t1), tensor_bincount(ev, t0, t1)):
         np.testing.assert_array_equal(other, reference_tensor)
+    np.testing.assert_array_equal(tonic_polarity_tensor(), polarity_tensor(ev, T_US, dt_us=DT_US, bins=BINS))
     np.testing.assert_allclose(
         voxel_add_at(ev, t0, t1), voxel_grid_bilinear(ev, bins=BINS, t0_us=t0, t1_us=t1), rtol=1e-4, atol=1e-3
     )
@@ -218,6 +225,8 @@ def main() -> None:
     record("tensor", "numpy.bincount", lambda: tensor_bincount(ev, t0, t1), n, r)
     record("tensor", "numpy.add.at", lambda: tensor_add_at(ev, t0, t1), n, tr)
     record("tensor", "tonic.ToFrame", tonic_tensor, n, tr)
+    record("polarity_tensor", "evvpr", lambda: polarity_tensor(ev, T_US, dt_us=DT_US, bins=BINS), n, r)
+    record("polarity_tensor", "tonic.ToFrame", tonic_polarity_tensor, n, tr)
     record("voxel", "evvpr", lambda: voxel_grid_bilinear(ev, bins=BINS, t0_us=t0, t1_us=t1), n, r)
     record("voxel", "numpy.add.at", lambda: voxel_add_at(ev, t0, t1), n, tr)
     record("voxel", "tonic.ToVoxelGrid", lambda: to_voxel(structured), n, tr)
@@ -258,6 +267,7 @@ def main() -> None:
         "image: evvpr / numpy.bincount": ratio("image", "evvpr", "numpy.bincount"),
         "tensor: evvpr / tonic.ToFrame": ratio("tensor", "evvpr", "tonic.ToFrame"),
         "tensor: evvpr / numpy.add.at": ratio("tensor", "evvpr", "numpy.add.at"),
+        "polarity tensor: evvpr / tonic.ToFrame": ratio("polarity_tensor", "evvpr", "tonic.ToFrame"),
         "tensor: evvpr / numpy.bincount": ratio("tensor", "evvpr", "numpy.bincount"),
         "voxel: evvpr / tonic.ToVoxelGrid": ratio("voxel", "evvpr", "tonic.ToVoxelGrid"),
         "voxel: evvpr / numpy.add.at": ratio("voxel", "evvpr", "numpy.add.at"),

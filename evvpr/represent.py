@@ -150,16 +150,17 @@ _jit = njit(boundscheck=False)  # compiled on first use: importing this module s
 
 
 @_jit
-def _k_bin_counts(x, y, starts, height, width, out):
+def _k_bin_counts(x, y, p, starts, split, height, width, out):
+    # split: each bin's OFF then ON counts in planes 2k and 2k + 1; else one plane per bin
     plane = height * width
     for k in range(starts.size - 1):
-        base = k * plane
         for i in range(starts[k], starts[k + 1]):
             xi = np.int64(x[i])
             yi = np.int64(y[i])
             if xi >= width or yi >= height:
                 return i
-            out[base + yi * width + xi] += 1
+            c = 2 * k + (1 if p[i] > 0 else 0) if split else k
+            out[c * plane + yi * width + xi] += 1
     return -1
 
 
@@ -294,15 +295,20 @@ def time_bin_counts(events: Events, *, t0_us: int, t1_us: int, bins: int) -> np.
     numpy.ndarray
         int32, shape (T, H, W). Its sum is the number of events in the window.
     """
+    return _bin_counts(events, t0_us, t1_us, bins, split=False)
+
+
+def _bin_counts(events: Events, t0_us: int, t1_us: int, bins: int, *, split: bool) -> np.ndarray:
+    """:func:`time_bin_counts`, or with ``split`` each bin's OFF and ON counts apart: (T, 2, H, W)."""
     edges = bin_edges(t0_us, t1_us, bins)
     starts = np.searchsorted(events.t_us, edges, side="left").astype(np.int64)
     h, w = events.size.shape
-    n_bins = len(edges) - 1
-    out = np.zeros(n_bins * h * w, np.int32)
-    bad = _k_bin_counts(events.x, events.y, starts, h, w, out)
+    shape = (len(edges) - 1, *((2,) if split else ()), h, w)
+    out = np.zeros(int(np.prod(shape)), np.int32)
+    bad = _k_bin_counts(events.x, events.y, events.p, starts, split, h, w, out)
     if bad >= 0:
         _raise_outside(events, bad)
-    return out.reshape(n_bins, h, w)
+    return out.reshape(shape)
 
 
 # ============================================================ Ev-ReconNet
@@ -428,10 +434,7 @@ def polarity_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bi
         float32, shape (T, 2, H, W), values in [0, 255].
     """
     t0, t1 = window_bounds(t_us, dt_us)
-    window = _select(events, t0, t1)
-    on = window.p > 0
-    return _peak_to_255(np.stack([time_bin_counts(window[~on], t0_us=t0, t1_us=t1, bins=bins),
-                                  time_bin_counts(window[on], t0_us=t0, t1_us=t1, bins=bins)], axis=1))
+    return _peak_to_255(_bin_counts(events, t0, t1, bins, split=True))
 
 
 # =================================================== other representations

@@ -318,6 +318,7 @@ def test_coordinates_outside_the_sensor_raise_with_the_index():
         lambda: signed_count_image(bad),
         lambda: polarity_histogram(bad),
         lambda: time_bin_counts(bad, t0_us=0, t1_us=3, bins=2),
+        lambda: polarity_tensor(bad, 2, dt_us=2, bins=2),
         lambda: voxel_grid_bilinear(bad),
         lambda: time_surface(bad, t_ref_us=5, tau_us=1),
     ):
