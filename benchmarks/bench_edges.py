@@ -1,19 +1,20 @@
 """Edge images per second at 346x260 on CPU: Ev-ReconNet-C and the Canny baseline.
 
 Same input for every method in one run: the input of the shipped ``evreconnet-c``
-(346x260; its polarity image, OFF and ON counts standardised) of ``--events`` random
+(346x260; its polarity tensor, OFF and ON counts of 6 time bins) of ``--events`` random
 events in a 0.2 s window,
 and a uint8 intensity frame of the same size (a smoothed random scene). Measured,
 on one core (torch, OpenCV and numba single-threaded, the process pinned to one
 CPU):
 
-- ``evreconnet-c`` (the shipped architecture, widths 8, 16, 32, 64 and two input
+- ``evreconnet-c`` (the shipped architecture, widths 8, 16, 32, 64 and twelve input
   channels; random weights, which do not change the speed), batch 1 and batch ``--batch``: eager torch in inference mode,
   the eager model in channels-last memory layout, TorchScript (traced and frozen)
   and ``torch.compile`` (inductor; skipped with the reason when it fails). Every
   variant's output is checked against eager before timing;
 - end to end for one image: the network's input from the events (evvpr.represent) plus
-  the eager network;
+  the network as ``evvpr edges`` runs it (``UNetReconstructor``: channels-last), and the
+  same flip-averaged (``--flip-average``, two passes);
 - ``canny-aps`` (scikit-image Canny, evvpr's definition) and its peer, OpenCV's
   ``cv2.Canny`` on the same frame (a different detector implementation; its speed
   is what a user choosing OpenCV would get).
@@ -161,13 +162,9 @@ def main() -> None:
             compile_note = f"failed: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
             print(f"torch.compile {compile_note}")
 
-    def end_to_end():
-        img = network_input()
-        with torch.inference_mode():
-            return torch.sigmoid(model(torch.from_numpy(img)[None]))
-
-    record(f"{kind.replace('_', ' ')} + evreconnet-c eager, batch 1", end_to_end, 1)
-    flipped = UNetReconstructor(build_unet(arch, seed=0), flip_average=True)  # channels-last inside
+    single = UNetReconstructor(build_unet(arch, seed=0))  # what evvpr edges runs: channels-last inside
+    record(f"{kind.replace('_', ' ')} + evreconnet-c (evvpr edges), batch 1", lambda: single(network_input()[None]), 1)
+    flipped = UNetReconstructor(build_unet(arch, seed=0), flip_average=True)
     record("evreconnet-c flip-averaged (evvpr edges --flip-average), batch 1", lambda: flipped(image[None]), 1)
 
     canny = CannyAps()
