@@ -4,18 +4,25 @@ The converted (not retrained) ``evreconnet-c`` is simulated, spiking and as its 
 twin, under each row of the grid below, on validation pairs of world 4 (3 places of
 each traverse: these pick the shipped presentation) and on the held-out pairs of
 world 5 that ``run.py`` scores (2 places of each traverse). The CNN's own scores
-on the same pairs are printed first. Writes ``presentation.json`` beside this file.
+on the same pairs are printed first. A CNN that takes one image of the window (the
+event or polarity image) is simulated under every row; one on a stacked tensor of
+time bins (the shipped one) under ``"static"`` only, the one presentation it admits.
+Writes ``presentation.json`` beside this file (``--out`` elsewhere).
 
 Usage (from the repository root)::
 
     uv run python experiments/evreconnet_s/presentation.py
+    uv run python experiments/evreconnet_s/presentation.py \
+        --cnn out/train_evreconnet_c/previous_polarity_image/evreconnet_c --out out/presentation_image.json
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 import tomllib
+from pathlib import Path
 
 
 from run import HERE, ROOT, input_kinds, places, recordings, world  # the experiment's helpers
@@ -30,6 +37,7 @@ GRID = (
     ("cumulative", 0.030, 1),
     ("cumulative", 0.030, 3),
     ("cumulative", 0.050, 1),
+    ("static", 0.020, 1),
 )
 
 
@@ -44,45 +52,62 @@ def main() -> None:
     from evvpr.snn.run import Readout
     from evvpr.snn.train import evaluate
 
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cnn", type=Path, default=None, help="CNN checkpoint (default: config.toml's)")
+    parser.add_argument("--out", type=Path, default=HERE / "presentation.json")
+    args = parser.parse_args()
     started = time.perf_counter()
     cfg = tomllib.loads((HERE / "config.toml").read_text())
     d, c = cfg["data"], cfg["convert"]
     roots = [(HERE / p).resolve() for p in cfg["worlds"]]
-    cnn = load_checkpoint((HERE / cfg["cnn"]).resolve()).model.eval()
-    image_kind, tensor_kind = input_kinds(cnn)
-    tensor_cfg = PairsConfig(target="edges", input_kind=tensor_kind, dt_us=d["dt_us"], bins=d["bins"])
-    image_cfg = PairsConfig(target="edges", input_kind=image_kind, dt_us=d["dt_us"])
-    sets = {}
+    cnn_path = args.cnn.resolve() if args.cnn else (HERE / cfg["cnn"]).resolve()
+    checkpoint = load_checkpoint(cnn_path)
+    cnn, cnn_info = checkpoint.model.eval(), {"input": checkpoint.config.get("input", {})}
+    image_kind = cnn_info["input"].get("kind", "event_image")
+    grid = [row for row in GRID if row[0] == "static" or image_kind in ("event_image", "polarity_image")]
+    pairs, sets = {}, {}
+
+    def pairs_of(files, kind, bins):
+        if (files[0], kind, bins) not in pairs:
+            pairs[files[0], kind, bins] = build_pairs(files, PairsConfig(target="edges", input_kind=kind,
+                                                                         dt_us=d["dt_us"], bins=bins))
+        return pairs[files[0], kind, bins]
+
     # 3 and 2 places per traverse keep the grid of presentations (presentation.json) affordable
     for name, seed, per in (("validation", d["val_seed"], 3), ("held_out", d["test_seed"], 2)):
         files = recordings(world(seed, roots))
-        tensors = build_pairs(files, tensor_cfg)
-        pick = places(tensors, per)
-        sets[name] = (tensors.subset(pick), build_pairs(files, image_cfg).subset(pick))
+        images = pairs_of(files, *input_kinds(cnn_info, "static", d["bins"])[0])
+        sets[name] = (files, places(images, per))
     torch.set_num_threads(1)
+    image_pairs = {name: pairs_of(files, *input_kinds(cnn_info, "static", d["bins"])[0]).subset(pick)
+                   for name, (files, pick) in sets.items()}
     rows = [{"model": "evreconnet-c", **{name: evaluate_pairs(cnn, img, batch_size=2)["score"]
-                                         for name, (_, img) in sets.items()}}]
+                                         for name, img in image_pairs.items()}}]
     print(rows[0], flush=True)
     base = convert(cnn, ConvertConfig(neuron=c["neuron"], synapse_tau=c["synapse_tau"], max_rate=c["max_rate"],
                                       bins=d["bins"], pool=c["pool"], readout=Readout(0.010, "mean")))
-    for presentation, bin_s, k in GRID:
-        net = base.with_config(presentation=presentation, steps_per_bin=k, dt=bin_s / k)
+    for presentation, bin_s, k in grid:
+        # "static" shows the CNN's input as it is; the others standardise the sum of the bins (as run.py)
+        net = base.with_config(presentation=presentation, steps_per_bin=k, dt=bin_s / k,
+                               input_norm="scale" if presentation == "static" else "standardize")
         row = {"presentation": presentation, "bin_s": bin_s, "steps_per_bin": k, "dt_s": bin_s / k,
                "steps": k * d["bins"]}
-        for name, (tensors, _) in sets.items():
+        for name, (files, pick) in sets.items():
+            tensors = pairs_of(files, *input_kinds(cnn_info, presentation, d["bins"])[1]).subset(pick)
             for mode in ("spiking", "rate"):
                 row[f"{name}_{mode}"] = evaluate(net, tensors.inputs, tensors.targets, mode=mode,
                                                  key=jax.random.key(0))["score"]
         rows.append(row)
         print(row, flush=True)
     results = {
-        "command": "uv run python experiments/evreconnet_s/presentation.py",
-        "pairs": {name: len(t) for name, (t, _) in sets.items()},
+        "command": "uv run python experiments/evreconnet_s/presentation.py"
+                   + (f" --cnn {args.cnn}" if args.cnn else ""),
+        "pairs": {name: len(pick) for name, (_, pick) in sets.items()},
         "rows": rows,
         "seconds": time.perf_counter() - started,
-        "cnn": str((HERE / cfg["cnn"]).resolve().relative_to(ROOT)),
+        "cnn": str(cnn_path.relative_to(ROOT)) if cnn_path.is_relative_to(ROOT) else str(cnn_path),
     }
-    (HERE / "presentation.json").write_text(json.dumps(results, indent=2) + "\n")
+    args.out.write_text(json.dumps(results, indent=2) + "\n")
 
 
 if __name__ == "__main__":

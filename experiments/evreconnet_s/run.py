@@ -85,21 +85,24 @@ def load_cnn(path: Path, train_files: list[Path], work: Path):
                       threads=None)
     result = train_edges(cfg, progress=False)
     return result.model, {"source": "trained here (no shipped checkpoint)", "trained_here": True,
-                          "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch}
+                          "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch,
+                          "input": {"kind": cfg.pairs.input_kind, "bins": cfg.pairs.bins, "dt_us": cfg.pairs.dt_us}}
 
 
-def input_kinds(cnn, cnn_info: dict, presentation: str, bins: int) -> tuple[tuple[str, int], tuple[str, int]]:
+def input_kinds(cnn_info: dict, presentation: str, bins: int) -> tuple[tuple[str, int], tuple[str, int]]:
     """The CNN's input and the SNN's, each ``(kind, bins)``: under the ``"static"``
-    presentation both are the CNN's own input; otherwise the event image and the event
-    tensor of ``bins`` bins, or for a CNN of two input channels the polarity image and
-    tensor (OFF and ON apart)."""
+    presentation both are the CNN's own input; otherwise the CNN takes one image of
+    the window (the event or polarity image) and the SNN the tensor of ``bins`` bins
+    that sums to it."""
+    own = cnn_info.get("input", {})
+    image = (own.get("kind", "event_image"), int(own.get("bins", bins)))
     if presentation == "static":
-        own = cnn_info.get("input", {})
-        image = (own.get("kind", "event_image"), int(own.get("bins", bins)))
         return image, image
-    if cnn.config.in_channels == 2:
-        return ("polarity_image", bins), ("polarity_tensor", bins)
-    return ("event_image", bins), ("event_tensor", bins)
+    tensors = {"event_image": "event_tensor", "polarity_image": "polarity_tensor"}
+    if image[0] not in tensors:
+        raise ValueError(f"presentation {presentation!r} shows the bins of one window image, but the CNN takes "
+                         f"{image[0]} ({image[1]} bins): use presentation = 'static'")
+    return image, (tensors[image[0]], bins)
 
 
 def places(pairs, per_traverse: int) -> np.ndarray:
@@ -160,7 +163,7 @@ def main() -> None:
     t0 = time.perf_counter()
     cnn, cnn_info = load_cnn((base / cfg["cnn"]).resolve(), train_files, work)
     cnn.eval()
-    (image_kind, image_bins), (tensor_kind, tensor_bins) = input_kinds(cnn, cnn_info, c.get("presentation", "bins"),
+    (image_kind, image_bins), (tensor_kind, tensor_bins) = input_kinds(cnn_info, c.get("presentation", "bins"),
                                                                        d["bins"])
     tensor_cfg = PairsConfig(target="edges", input_kind=tensor_kind, dt_us=d["dt_us"], bins=tensor_bins)
     train = build_pairs(train_files, tensor_cfg)

@@ -5,11 +5,12 @@
 
 At inference, with the shipped networks (no retraining per setting):
 
-- ``evreconnet-s`` (the spiking network, trained at T = 10) is presented event tensors of
-  T bins of the window ``[t - dt, t + dt)``: the network presents bins one after
-  another (one input channel, each bin held for ``steps_per_bin`` steps), so it takes any T
-  through :meth:`evvpr.snn.network.Network.with_config` (``bins = T``);
-- ``evreconnet-c`` (the CNN on the event image) takes no bins: only dt is swept;
+- ``evreconnet-s`` (the spiking network, trained at T = 10) is presented T bins
+  (:meth:`evvpr.snn.network.Network.with_config`, ``bins = T``, each bin held for
+  ``steps_per_bin`` steps): bins of the event tensor of ``[t - dt, t + dt)`` for a
+  network shown them one after another, or T presentations of the CNN's own input
+  under ``presentation = "static"`` (the shipped network: its 6-bin polarity tensor);
+- ``evreconnet-c`` (the CNN) takes its own input, whose bins its weights fix: only dt is swept;
 - reference methods (``raw``) do not depend on either and are evaluated with each dt.
 
 One :func:`evvpr.vpr.evaluate.evaluate` per dt, with every T as its own method
@@ -60,7 +61,9 @@ def register_settings(bins: list[int], dt_us: int, steps_per_bin: int | None) ->
     def s_load(T):
         def load(weights=None, **options):
             base = load_snn_reconstructor(weights, steps_per_bin=steps_per_bin)
+            static = base.net.config.presentation == "static"  # T presented bins of the CNN's own input
             return SNNReconstructor(base.net.with_config(bins=T), name=f"evreconnet-s-T{T}-dt{ms}ms", dt_us=dt_us,
+                                    bins=base.bins if static else None, input_kind=base.input_kind,
                                     seed=base.seed, metadata=base.metadata, **options)
         return load
 
