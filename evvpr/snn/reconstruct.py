@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from evvpr.edges.registry import RECONSTRUCTORS, ReconstructorSpec
+from evvpr.edges.registry import EVENT_INPUT_KINDS, RECONSTRUCTORS, ReconstructorSpec
 
 __all__ = ["NAME", "SHIPPED_WEIGHTS", "SNNReconstructor", "load_snn_reconstructor", "register"]
 
@@ -63,8 +63,6 @@ class SNNReconstructor:
     def __init__(self, net, *, name: str = NAME, dt_us: int = 100_000, bins: int | None = None,
                  input_kind: str | None = None, batch_size: int = 1, seed: int = 0, mode: str = "spiking",
                  steps_per_bin: int | None = None, metadata: dict[str, Any] | None = None) -> None:
-        from evvpr.edges.registry import EVENT_INPUT_KINDS
-
         if mode not in ("spiking", "rate"):
             raise ValueError(f"mode must be 'spiking' or 'rate', found {mode!r}")
         if steps_per_bin is not None:
