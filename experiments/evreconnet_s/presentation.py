@@ -25,7 +25,7 @@ import tomllib
 from pathlib import Path
 
 
-from run import HERE, ROOT, input_kinds, places, recordings, world  # the experiment's helpers
+from run import HERE, ROOT, input_kinds, input_norm, places, recordings, world  # the experiment's helpers
 
 #: (presentation, bin duration s, steps per bin): the grid, the shipped setting among it.
 GRID = (
@@ -87,9 +87,8 @@ def main() -> None:
     base = convert(cnn, ConvertConfig(neuron=c["neuron"], synapse_tau=c["synapse_tau"], max_rate=c["max_rate"],
                                       bins=d["bins"], pool=c["pool"], readout=Readout(0.010, "mean")))
     for presentation, bin_s, k in grid:
-        # "static" shows the CNN's input as it is; the others standardise the sum of the bins (as run.py)
         net = base.with_config(presentation=presentation, steps_per_bin=k, dt=bin_s / k,
-                               input_norm="scale" if presentation == "static" else "standardize")
+                               input_norm=input_norm(presentation))
         row = {"presentation": presentation, "bin_s": bin_s, "steps_per_bin": k, "dt_s": bin_s / k,
                "steps": k * d["bins"]}
         for name, (files, pick) in sets.items():

@@ -105,6 +105,11 @@ def input_kinds(cnn_info: dict, presentation: str, bins: int) -> tuple[tuple[str
     return image, (tensors[image[0]], bins)
 
 
+def input_norm(presentation: str) -> str:
+    """``"static"`` shows the CNN's input as it is (scale 1); the others standardise the sum of the bins."""
+    return "scale" if presentation == "static" else "standardize"
+
+
 def places(pairs, per_traverse: int) -> np.ndarray:
     """Indices of ``per_traverse`` places spread evenly over each traverse of ``pairs``."""
     out = []
@@ -180,8 +185,7 @@ def main() -> None:
     convert_cfg = ConvertConfig(neuron=c["neuron"], synapse_tau=c["synapse_tau"], max_rate=c["max_rate"],
                                 steps_per_bin=c["steps_per_bin"], dt=c.get("dt", 0.001), bins=d["bins"], pool=c["pool"],
                                 presentation=c.get("presentation", "bins"), readout=Readout(0.010, "mean"),
-                                # "static" shows the CNN's input as it is; the others standardise the bins' sum
-                                input_norm="scale" if c.get("presentation") == "static" else "standardize")
+                                input_norm=input_norm(c.get("presentation", "bins")))
     net0 = convert(cnn, convert_cfg)
     with torch.no_grad():
         ref = cnn(torch.from_numpy(test_img.inputs[:1])).numpy()
