@@ -273,7 +273,8 @@ def main() -> None:
         "fraction_of_pixels_within_0.05_jax_vs_snntorch": close,
         "max_abs_logit_diff_inputs_over_20": quiet_gap,
         "max_abs_logit_diff_small_unet_zero_biases": small_gap,
-        "note": "snntorch.Leaky emits at most one spike per step; nengo's SpikingRectifiedLinear several",
+        "note": ("snntorch.Leaky emits at most one spike per step; nengo's SpikingRectifiedLinear several. "
+                 "The JAX network computes its first convolution once per held bin, the snntorch loop every step"),
     })
     _ = jax
 

@@ -33,7 +33,9 @@ is a linear op with weights ``1 / k^2`` that a chip can fold into the next layer
 
 Presentation (:func:`simulate`): the ``T`` bins of an event tensor are normalised
 (:func:`prepare_input`) and presented one after another, each held for
-``steps_per_bin`` steps of ``dt``; nothing is reset between bins. Each presented
+``steps_per_bin`` steps of ``dt``; nothing is reset between bins. The ops that read
+the input through no neurons (padding and the first convolution) are constant while
+a bin is held and are computed once per bin (once per presentation when static). Each presented
 bin holds that bin's events (``presentation = "bins"``), the running mean of the
 bins so far (``"cumulative"``: the input accumulates the window's events, and the
 last bin is what the CNN sees), or the CNN's own input in every bin (``"static"``:
@@ -515,9 +517,14 @@ def _pool(x, op: Pool, mode: str | None = None):
 
 
 def _evaluate(program, weights, x, neuron_fn, *, collect: bool = False):
-    """Run ``program`` once; ``neuron_fn(op, value)`` gives each neuron op's output."""
-    bufs = {"input": x}
+    """Run ``program`` once; ``neuron_fn(op, value)`` gives each neuron op's output.
+
+    ``x`` is the input, or a dict of buffers already computed (:func:`_hold`), whose
+    ops are skipped."""
+    bufs = dict(x) if isinstance(x, dict) else {"input": x}
     for op in program:
+        if op.name in bufs:
+            continue
         if isinstance(op, Conv):
             out = _conv(bufs[op.src], weights[op.name]["weight"], weights[op.name]["bias"], op)
         elif isinstance(op, ConvTranspose):
@@ -538,6 +545,29 @@ def _evaluate(program, weights, x, neuron_fn, *, collect: bool = False):
             raise TypeError(f"unknown op {op!r}")
         bufs[op.name] = out
     return bufs if collect else bufs[program[-1].name]
+
+
+def _held_ops(program) -> tuple[Op, ...]:
+    """The ops that read the input through no neurons (padding, the first convolution):
+    constant while a bin is held, so :func:`simulate` computes them once per bin."""
+    held, ops = {"input"}, []
+    for op in program:
+        if not isinstance(op, Neurons) and all(src in held for src in op.inputs):
+            held.add(op.name)
+            ops.append(op)
+    return tuple(ops)
+
+
+@functools.partial(jax.jit, static_argnames=("program", "static"))
+def _hold(program, weights, x, static: bool):
+    """The held buffers (``"input"`` and :func:`_held_ops`) of presented bins ``x``
+    ``(T, N, H, W, C)``, each ``(T, N, ...)``: computed on the first bin alone when every
+    bin is the same (``static``), on all bins in one batch otherwise."""
+    shown = x[:1] if static else x
+    bufs = _evaluate(_held_ops(program), weights, shown.reshape(-1, *x.shape[2:]), None, collect=True)
+    t, n = x.shape[:2]
+    return {name: jnp.broadcast_to(v.reshape(shown.shape[0], n, *v.shape[1:]), (t, n, *v.shape[1:]))
+            for name, v in bufs.items()}
 
 
 def _neuron_params(model: NeuronModel, config: SNNConfig, s):
@@ -753,8 +783,9 @@ def make_cell(program: tuple[Op, ...], config: SNNConfig, mode: str = "spiking",
               remat: bool = False):
     """The one-step cell of a network for :func:`evvpr.snn.run.run` (cached).
 
-    ``cell(x, state, params) -> (output, state)`` with ``x`` one normalised bin
-    ``(N, H, W, 1)``, ``state`` from :func:`init_state` and ``params = (weights,
+    ``cell(x, state, params) -> (output, state)`` with ``x`` the buffers of one held
+    bin (``{"input": (N, H, W, C), ...}``, :func:`_hold`: the ops that read the input
+    through no neurons are computed once per bin, not per step), ``state`` from :func:`init_state` and ``params = (weights,
     scales)``. The output is the logit ``(N, H, W, 1)``, or ``(logit, taps)`` with
     ``count=True`` (spikes per neuron op as ``"spikes/<op>"``, input activity per
     linear and pooling op under the op's name). ``mode``: see :data:`MODES`.
@@ -939,7 +970,8 @@ def simulate(net: Network, tensor, *, key: jax.Array | None = None, mode: str = 
     k = net.config.steps_per_bin if steps_per_bin is None else int(steps_per_bin)
     cell = make_cell(net.program, net.config, mode, count, remat)
     state = init_state(net, x.shape[1:4], key=key, mode=mode)
-    res = run(cell, x, state, (net.params, net.scales), steps_per_bin=k, readout=net.config.readout,
+    held = _hold(net.program, net.params, x, net.config.presentation == "static")
+    res = run(cell, held, state, (net.params, net.scales), steps_per_bin=k, readout=net.config.readout,
               dt=net.config.dt, select=_select if count else _identity, count=_count if count else None,
               record_steps=record_steps, unroll=unroll)
     outputs = jnp.transpose(res.outputs, (0, 1, 4, 2, 3))

@@ -254,3 +254,26 @@ def test_unrolled_time_loop_equals_the_scan(small_net):
     grads = [jax.grad(loss)(small_net.params, u) for u in (False, True)]
     for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("presentation", ["bins", "static"])
+def test_held_first_layer_equals_evaluating_every_step(small_net, presentation):
+    # simulate computes the ops that read the input through no neurons once per bin (once per
+    # presentation when static); the cell fed the raw input recomputes them at every step
+    from evvpr.snn.network import _held_ops, make_cell
+    from evvpr.snn.run import run
+
+    net = small_net.with_config(presentation=presentation)
+    assert [op.name for op in _held_ops(net.program)] == ["pad", "encoder.0.conv"]
+    tensor = _tensor((2, 1 if presentation == "static" else 3, 10, 12), seed=8)
+    key = jax.random.key(4)
+    held = simulate(net, tensor, key=key, count=True)
+    x = prepare_input(net, tensor)
+    cell = make_cell(net.program, net.config, "spiking", True)
+    raw = run(cell, {"input": x}, init_state(net, x.shape[1:4], key=key), (net.params, net.scales),
+              steps_per_bin=net.config.steps_per_bin, readout=net.config.readout, dt=net.config.dt,
+              select=lambda o: o[0], count=lambda o, s, p: o[1])
+    np.testing.assert_allclose(np.asarray(held.outputs), np.transpose(np.asarray(raw.outputs), (0, 1, 4, 2, 3)),
+                               rtol=1e-6, atol=1e-6)
+    for name, counts in raw.counts.items():
+        np.testing.assert_allclose(np.asarray(held.counts[name]), np.asarray(counts), rtol=1e-6, err_msg=name)
