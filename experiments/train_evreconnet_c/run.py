@@ -59,6 +59,9 @@ VARIANTS = {
     # twenty more training worlds (seeds 6-25) beside seeds 1-3: 1242 pairs
     "polarity-worlds23": {"seeds": tuple(range(6, 26)), "data": _POLARITY},
     "polarity-tensor6": {"data": _POLARITY_TENSOR6},  # config.toml itself: the shipped checkpoint's run
+    # the loss weighted towards the metric: cross-entropy + w (1 - MS-SSIM), w = 3 and 10 (config.toml: 1)
+    "polarity-tensor6-msssim3": {"train": {"ms_ssim_weight": 3.0}, "data": _POLARITY_TENSOR6},
+    "polarity-tensor6-msssim10": {"train": {"ms_ssim_weight": 10.0}, "data": _POLARITY_TENSOR6},
     # the training worlds driven again at these mean speeds (m/s; the worlds' default is 10) and added
     "speeds5-20": {"speeds": (5.0, 20.0), "data": _EVENT_IMAGE},
 }
