@@ -35,8 +35,8 @@ Presentation (:func:`simulate`): the ``T`` bins of an event tensor are normalise
 (:func:`prepare_input`) and presented one after another, each held for
 ``steps_per_bin`` steps of ``dt``; nothing is reset between bins. The ops that read
 the input through no neurons (padding and the first convolution) are constant while
-a bin is held and are computed once per bin (once per presentation when static). Each presented
-bin holds that bin's events (``presentation = "bins"``), the running mean of the
+a bin is held and are computed once per bin (once per presentation when static).
+Each presented bin holds that bin's events (``presentation = "bins"``), the running mean of the
 bins so far (``"cumulative"``: the input accumulates the window's events, and the
 last bin is what the CNN sees), or the CNN's own input in every bin (``"static"``:
 NengoDL's way of presenting an image for ``T`` steps; the network then takes any
@@ -785,8 +785,8 @@ def make_cell(program: tuple[Op, ...], config: SNNConfig, mode: str = "spiking",
 
     ``cell(x, state, params) -> (output, state)`` with ``x`` the buffers of one held
     bin (``{"input": (N, H, W, C), ...}``, :func:`_hold`: the ops that read the input
-    through no neurons are computed once per bin, not per step), ``state`` from :func:`init_state` and ``params = (weights,
-    scales)``. The output is the logit ``(N, H, W, 1)``, or ``(logit, taps)`` with
+    through no neurons are computed once per bin, not per step), ``state`` from
+    :func:`init_state` and ``params = (weights, scales)``. The output is the logit ``(N, H, W, 1)``, or ``(logit, taps)`` with
     ``count=True`` (spikes per neuron op as ``"spikes/<op>"``, input activity per
     linear and pooling op under the op's name). ``mode``: see :data:`MODES`.
     ``remat`` recomputes the step in the backward pass instead of storing it.

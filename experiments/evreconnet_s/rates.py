@@ -27,9 +27,7 @@ import time
 import tomllib
 from pathlib import Path
 
-import numpy as np
-
-from run import HERE, ROOT, places, recordings, world  # the experiment's helpers
+from run import HERE, ROOT, places, recordings, spikes, world  # the experiment's helpers
 
 SCALARS = (100.0, 50.0, 25.0, 12.5, 6.25)  #: Hz per unit of activation, every layer
 DATA = ((99.9, 1000.0), (99.9, 3000.0), (99.0, 300.0))  #: (percentile, max_rate Hz) per layer from data
@@ -45,12 +43,9 @@ def main() -> None:
     d = cfg["data"]
     roots = [(HERE / p).resolve() for p in cfg["worlds"]]
 
-    import jax
-
     from converters.normalize import data_scales, scale_firing_rates
     from evvpr import energy
     from evvpr.edges.data import PairsConfig, build_pairs
-    from evvpr.snn.network import firing_rates, layer_counts, simulate
     from evvpr.snn.train import evaluate, load_network
 
     net, doc = load_network(args.weights)
@@ -69,12 +64,9 @@ def main() -> None:
     for kind, setting, scaled in variants:
         t0 = time.perf_counter()
         score = evaluate(scaled, test.inputs, test.targets)["score"]
-        sim = simulate(scaled, test.inputs[:nf], key=jax.random.key(0), count=True)
-        rates = firing_rates(scaled, sim.counts, sim.steps)
-        counts = layer_counts(scaled, test.inputs.shape[-2:], counts=sim.counts, steps=sim.steps)
-        joules = {mode: energy.estimate(counts, "loihi", timesteps=sim.steps, dt=scaled.config.dt, mode=mode).total_j
+        counts, _, mean_rate, steps = spikes(scaled, test.inputs[:nf])
+        joules = {mode: energy.estimate(counts, "loihi", timesteps=steps, dt=scaled.config.dt, mode=mode).total_j
                   for mode in ("keras-spiking", "measured")}
-        mean_rate = float(np.mean(list(rates.values())))
         rows.append({"scales": kind, **setting, "ms_ssim": score, "mean_firing_rate_hz": mean_rate,
                      "spikes_per_neuron_step": mean_rate * scaled.config.dt,
                      "loihi_j_keras_spiking": joules["keras-spiking"], "loihi_j_measured": joules["measured"],

@@ -110,6 +110,19 @@ def input_norm(presentation: str) -> str:
     return "scale" if presentation == "static" else "standardize"
 
 
+def spikes(net, frames):
+    """The spikes of ``net`` on ``frames`` (seed 0): its energy rows per layer, firing rates
+    per layer (Hz), their mean and the steps simulated."""
+    import jax
+
+    from evvpr.snn.network import firing_rates, layer_counts, simulate
+
+    sim = simulate(net, frames, key=jax.random.key(0), count=True)
+    rates = firing_rates(net, sim.counts, sim.steps)
+    rows = layer_counts(net, frames.shape[-2:], counts=sim.counts, steps=sim.steps)
+    return rows, rates, float(np.mean(list(rates.values()))), sim.steps
+
+
 def places(pairs, per_traverse: int) -> np.ndarray:
     """Indices of ``per_traverse`` places spread evenly over each traverse of ``pairs``."""
     out = []
@@ -152,7 +165,7 @@ def main() -> None:
     from evvpr import energy
     from evvpr.edges.data import PairsConfig, build_pairs
     from evvpr.edges.train import evaluate_pairs
-    from evvpr.snn.network import firing_rates, layer_counts, rate_forward, simulate
+    from evvpr.snn.network import rate_forward, simulate
     from evvpr.snn.run import Readout
     from evvpr.snn.train import FitConfig, evaluate, fit, save_network
 
@@ -263,14 +276,11 @@ def main() -> None:
     # ----------------------------------------------------------------- energy
     t0 = time.perf_counter()
     nf = int(cfg["energy"]["frames"])
-    sim = simulate(best, test.inputs[:nf], key=jax.random.key(0), count=True)
-    rows_s = layer_counts(best, (h, w), counts=sim.counts, steps=sim.steps)
+    rows_s, rates, mean_rate, steps_s = spikes(best, test.inputs[:nf])
     rows_c = energy.count_torch(cnn, torch.from_numpy(test_img.inputs[:1]))
-    rates = firing_rates(best, sim.counts, sim.steps)
-    mean_rate = float(np.mean(list(rates.values())))
     table_vi = []
     for model_name, rows, devices, steps in (("evreconnet-c", rows_c, ("cpu", "gpu"), 1),
-                                             ("evreconnet-s", rows_s, ("loihi", "spinnaker2"), sim.steps)):
+                                             ("evreconnet-s", rows_s, ("loihi", "spinnaker2"), steps_s)):
         for device in devices:
             for mode in ("keras-spiking", "measured"):
                 est = energy.estimate(rows, device, timesteps=steps, dt=best.config.dt, mode=mode)
