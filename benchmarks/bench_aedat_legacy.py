@@ -12,20 +12,16 @@ runs after a warm-up. The peers are tonic's ``read_dvs_ibm`` (AEDAT 3.1; it igno
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
-import os
-import statistics
 import struct
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, pin_one_core, write_json  # noqa: E402
+from common import argument_parser, load_average, measure, pin_one_core, write_report  # noqa: E402
 
 H, W = 260, 346
 HEADER31 = b"#!AER-DAT3.1\r\n#Format: RAW\r\n#Source 1: DAVIS346B\r\n#!END-HEADER\r\n"
@@ -65,20 +61,6 @@ def write_aedat2(path: Path, t, x, y, p) -> None:
         f.write(records.tobytes())
 
 
-def median_times(fn, *, repeat: int, warmup: int = 1) -> tuple[float, float]:
-    """Median wall and CPU (process) seconds of ``fn()`` after ``warmup`` calls. CPU time
-    is reported too because a shared machine stretches wall time with other load."""
-    for _ in range(warmup):
-        fn()
-    wall, cpu = [], []
-    for _ in range(repeat):
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-    return statistics.median(wall), statistics.median(cpu)
-
-
 def tonic_io():
     """tonic's ``io.py`` alone (numpy only); its DVS/IBM readers unpack two header values."""
     spec = importlib.util.find_spec("tonic")
@@ -89,7 +71,7 @@ def tonic_io():
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--events", type=int, default=10_000_000)
     parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args()
@@ -100,7 +82,7 @@ def main() -> None:
     header3 = tio.read_aedat_header_from_file
     n = args.events
     t, x, y, p = synthetic(n)
-    results = {"machine": machine(("tonic", "h5py")), "events": n, "sensor": f"{H}x{W}", "runs": {}}
+    rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         f31, f2 = Path(tmp) / "bench31.aedat", Path(tmp) / "bench2.aedat"
         write_aedat31(f31, t, x, y, p)
@@ -128,19 +110,21 @@ def main() -> None:
 
         for name, fn, size in (("aedat31_evvpr", evvpr31, f31), ("aedat31_tonic", tonic31, f31),
                                ("aedat2_evvpr", evvpr2, f2), ("aedat2_tonic", tonic2, f2)):
-            wall, cpu = median_times(fn, repeat=args.repeat)
-            results["runs"][name] = {"wall_s": wall, "cpu_s": cpu, "mev_per_s_wall": n / wall / 1e6,
-                                     "mev_per_s_cpu": n / cpu / 1e6, "file_mib": size.stat().st_size / 2**20}
+            timing = measure(fn, repeat=args.repeat)  # CPU time too: other load stretches wall time
+            wall, cpu = timing.wall_s, timing.cpu_s
+            rows[name] = timing.row(name, mev_per_s_wall=n / wall / 1e6, mev_per_s_cpu=n / cpu / 1e6,
+                                    file_mib=size.stat().st_size / 2**20)
             print(f"{name:15s} wall {wall:6.3f} s ({n / wall / 1e6:6.1f} M events/s)   "
                   f"cpu {cpu:6.3f} s ({n / cpu / 1e6:6.1f} M events/s)")
-    runs = results["runs"]
+    ratios = {}
     for fmt in ("aedat31", "aedat2"):
         for clock in ("wall", "cpu"):
-            ratio = runs[f"{fmt}_tonic"][f"{clock}_s"] / runs[f"{fmt}_evvpr"][f"{clock}_s"]
-            results[f"{fmt}_speedup_vs_tonic_{clock}"] = ratio
+            ratio = rows[f"{fmt}_tonic"][f"{clock}_s"] / rows[f"{fmt}_evvpr"][f"{clock}_s"]
+            ratios[f"{fmt}_speedup_vs_tonic_{clock}"] = ratio
             print(f"{fmt}: evvpr is {ratio:.2f}x tonic's speed ({clock} time)")
-    results["load_average_1min"] = os.getloadavg()[0]  # other load stretches wall time on a shared machine
-    write_json(Path(__file__).with_suffix(".json"), results)
+    write_report(args.out, Path(__file__).stem, packages=("tonic", "h5py"),
+                 input={"events": n, "sensor": f"{H}x{W}", "repeat": args.repeat},
+                 results=list(rows.values()), ratios=ratios, notes={"load_average": load_average()})
 
 
 if __name__ == "__main__":

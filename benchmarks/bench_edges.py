@@ -35,34 +35,20 @@ import os
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ[_var] = "1"
 
-import argparse
-import statistics
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, pin_one_core, write_json  # noqa: E402
+from common import argument_parser, measure, pin_one_core, write_report  # noqa: E402
 
 HEIGHT, WIDTH = 260, 346
 
 
-def _time(fn: Callable[[], object], repeat: int) -> dict[str, float]:
-    fn()  # warm-up
-    cpu, wall = [], []
-    for _ in range(repeat):
-        c0, w0 = time.process_time(), time.perf_counter()
-        fn()
-        cpu.append(time.process_time() - c0)
-        wall.append(time.perf_counter() - w0)
-    return {"cpu_s": statistics.median(cpu), "wall_s": statistics.median(wall)}
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--events", type=int, default=1_000_000)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--repeat", type=int, default=7)
@@ -74,10 +60,9 @@ def main() -> None:
     import torch
 
     from evvpr.edges.canny import CannyAps
+    from evvpr.edges.registry import UNetReconstructor, load_reconstructor
     from evvpr.edges.unet import build_unet, count_parameters, macs
     from evvpr.events import Events, SensorSize
-    from evvpr.edges.data import represent_window
-    from evvpr.edges.registry import UNetReconstructor, load_reconstructor
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -87,10 +72,11 @@ def main() -> None:
     t = np.sort(rng.integers(900_000, 1_100_000, n))
     events = Events.from_arrays(t, rng.integers(0, WIDTH, n), rng.integers(0, HEIGHT, n), rng.integers(0, 2, n), size)
     shipped = load_reconstructor("evreconnet-c")
-    arch, kind = shipped.model.config, shipped.input_kind
+    arch, kind = shipped.model.config, shipped.input.kind
+    spec = shipped.input.replace(dt_us=100_000)  # the network's input of the whole 0.2 s window
 
     def network_input():
-        return represent_window(events, 1_000_000, input_kind=kind, dt_us=100_000, bins=shipped.bins)
+        return spec.represent(events, 1_000_000)
 
     image = network_input()
     frame = cv2.GaussianBlur((rng.random((HEIGHT, WIDTH)) * 255).astype(np.uint8), (0, 0), 3)
@@ -101,12 +87,10 @@ def main() -> None:
     results: dict[str, dict] = {}
 
     def record(name: str, fn: Callable[[], object], images: int) -> None:
-        timing = _time(fn, args.repeat)
-        timing["images"] = images
-        timing["images_per_s"] = images / timing["cpu_s"]
-        results[name] = timing
-        print(f"{name:40s} {timing['images_per_s']:8.2f} images/s  (cpu {timing['cpu_s'] * 1e3:8.1f} ms, "
-              f"wall {timing['wall_s'] * 1e3:8.1f} ms)", flush=True)
+        timing = measure(fn, repeat=args.repeat, clock="cpu")
+        results[name] = row = timing.row(name, images=images, images_per_s=images / timing.cpu_s)
+        print(f"{name:40s} {row['images_per_s']:8.2f} images/s  (cpu {timing.cpu_s * 1e3:8.1f} ms, "
+              f"wall {timing.wall_s * 1e3:8.1f} ms)", flush=True)
 
     with torch.inference_mode():
         reference_1, reference_b = model(x1), model(xb)
@@ -162,9 +146,9 @@ def main() -> None:
             compile_note = f"failed: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
             print(f"torch.compile {compile_note}")
 
-    single = UNetReconstructor(build_unet(arch, seed=0))  # what evvpr edges runs: channels-last inside
+    single = UNetReconstructor(build_unet(arch, seed=0), input=spec)  # what evvpr edges runs: channels-last inside
     record(f"{kind.replace('_', ' ')} + evreconnet-c (evvpr edges), batch 1", lambda: single(network_input()[None]), 1)
-    flipped = UNetReconstructor(build_unet(arch, seed=0), flip_average=True)
+    flipped = UNetReconstructor(build_unet(arch, seed=0), input=spec, flip_average=True)
     record("evreconnet-c flip-averaged (evvpr edges --flip-average), batch 1", lambda: flipped(image[None]), 1)
 
     canny = CannyAps()
@@ -173,36 +157,33 @@ def main() -> None:
     record(f"canny-aps (scikit-image), batch {args.batch}", lambda: canny(frames_b), args.batch)
     record("peer: cv2.Canny (OpenCV), batch 1", lambda: cv2.Canny(frame, 50, 150), 1)
 
-    base1 = results["evreconnet-c eager, batch 1"]["images_per_s"]
-    ratios = {name: r["images_per_s"] / base1 for name, r in results.items() if name.startswith("evreconnet-c")}
-    ratios["canny-aps / cv2.Canny"] = (
+    base = "evreconnet-c eager, batch 1"
+    speed = {name: r["images_per_s"] / results[base]["images_per_s"] for name, r in results.items()
+             if name.startswith("evreconnet-c")}
+    speed["canny-aps / cv2.Canny"] = (
         results["canny-aps (scikit-image), batch 1"]["images_per_s"]
         / results["peer: cv2.Canny (OpenCV), batch 1"]["images_per_s"]
     )
     print("\nspeed relative to eager batch 1:")
-    for name, ratio in ratios.items():
+    for name, ratio in speed.items():
         print(f"  {name:40s} x{ratio:.2f}")
+    ratios = {(name if name.startswith("canny") else f"{name} / {base}"): r for name, r in speed.items()}
 
-    write_json(
-        Path(__file__).with_suffix(".json"),
-        {
-            "benchmark": "edge images per second at 346x260",
-            "machine": machine(("torch", "opencv-python-headless", "scikit-image", "numba")),
+    write_report(
+        args.out, Path(__file__).stem, packages=("torch", "opencv-python-headless", "scikit-image", "numba"),
+        input={
+            "height": HEIGHT,
+            "width": WIDTH,
+            "events_in_window": n,
+            "batch": args.batch,
             "threads": 1,
-            "input": {
-                "height": HEIGHT,
-                "width": WIDTH,
-                "events_in_window": n,
-                "batch": args.batch,
-                "model": {**arch.to_dict(), "input_kind": kind, "parameters": count_parameters(model),
-                          "macs_per_image": macs(model.config, HEIGHT, WIDTH)},
-            },
             "repeat": args.repeat,
-            "timing": "median CPU seconds of the process after one warm-up (wall seconds recorded too)",
-            "results": results,
-            "ratios_vs_eager_batch1": ratios,
-            "torch_compile": compile_note or "ok",
+            "model": {**arch.to_dict(), "input_kind": kind, "parameters": count_parameters(model),
+                      "macs_per_image": macs(model.config, HEIGHT, WIDTH)},
         },
+        results=list(results.values()),
+        ratios=ratios,
+        notes={"torch_compile": compile_note or "ok"},
     )
 
 

@@ -14,7 +14,6 @@ writing and reading it keeps memory bounded.
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 import os
 import resource
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, pin_one_core, write_json  # noqa: E402
+from common import argument_parser, pin_one_core, write_report  # noqa: E402
 
 SIZE = (260, 346)
 PIECE = 1 << 20  # events per append / per read
@@ -86,7 +85,7 @@ def write_evvpr(path: str, n_events: int, compression: str | None) -> dict:
             elapsed += time.perf_counter() - t0
         t0 = time.perf_counter()
     elapsed += time.perf_counter() - t0  # close: flush + index + rename
-    return {"seconds": elapsed, "meps": n_events / elapsed / 1e6, "peak_rss_mib": _peak_mib(),
+    return {"wall_s": elapsed, "meps": n_events / elapsed / 1e6, "peak_rss_mib": _peak_mib(),
             "rss_before_mib": start_rss, "file_bytes": os.path.getsize(path)}
 
 
@@ -102,7 +101,7 @@ def read_evvpr(path: str, n_events: int) -> dict:
             checksum += int(events.x[-1])
     elapsed = time.perf_counter() - t0
     assert total == n_events, (total, n_events)
-    return {"seconds": elapsed, "meps": total / elapsed / 1e6, "peak_rss_mib": _peak_mib()}
+    return {"wall_s": elapsed, "meps": total / elapsed / 1e6, "peak_rss_mib": _peak_mib()}
 
 
 def lookup_evvpr(path: str, repeats: int = 2000) -> dict:
@@ -150,7 +149,7 @@ def write_plain(path: str, n_events: int) -> dict:
             ds["p"][k : k + n] = (piece.p > 0).view(np.uint8)
             k += n
             elapsed += time.perf_counter() - t0
-    return {"seconds": elapsed, "meps": n_events / elapsed / 1e6, "peak_rss_mib": _peak_mib(),
+    return {"wall_s": elapsed, "meps": n_events / elapsed / 1e6, "peak_rss_mib": _peak_mib(),
             "file_bytes": os.path.getsize(path)}
 
 
@@ -164,7 +163,7 @@ def read_plain(path: str, n_events: int) -> dict:
             t, x, y, p = (d[k : k + PIECE] for d in ds)
             _ = p.astype(np.int8) * 2 - 1  # same polarity mapping as evvpr's reader
     elapsed = time.perf_counter() - t0
-    return {"seconds": elapsed, "meps": n_events / elapsed / 1e6, "peak_rss_mib": _peak_mib()}
+    return {"wall_s": elapsed, "meps": n_events / elapsed / 1e6, "peak_rss_mib": _peak_mib()}
 
 
 def lookup_plain(path: str, repeats: int = 200) -> dict:
@@ -193,20 +192,18 @@ def lookup_plain(path: str, repeats: int = 200) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--events", type=int, default=100_000_000)
     parser.add_argument("--small-events", type=int, default=1_000_000, help="file for the size-independence check")
     parser.add_argument("--big-events", type=int, default=0, help="uncompressed file > 2 GB (e.g. 200000000)")
     parser.add_argument("--workdir", default=None)
-    parser.add_argument("--json", default=str(Path(__file__).with_suffix(".json")))
     args = parser.parse_args()
 
     workdir = Path(args.workdir or tempfile.mkdtemp(prefix="evvpr-bench-h5-"))
     workdir.mkdir(parents=True, exist_ok=True)
     n = args.events
     evvpr_path, plain_path, small_path = (str(workdir / f) for f in ("evvpr.h5", "plain.h5", "small.h5"))
-    result = {"benchmark": "bench_h5", "machine": machine(("h5py", "hdf5plugin")),
-              "input": {"events": n, "size_hw": SIZE, "rate_events_per_s": 10_000_000, "piece": PIECE}}
+    result = {}
 
     result["evvpr_write"] = run_phase(write_evvpr, evvpr_path, n, "blosc")
     result["evvpr_read"] = run_phase(read_evvpr, evvpr_path, n)
@@ -225,7 +222,7 @@ def main() -> None:
         os.remove(big)
     os.remove(evvpr_path)
 
-    result["ratios"] = {
+    ratios = {
         "write_vs_plain": result["evvpr_write"]["meps"] / result["plain_write"]["meps"],
         "read_vs_plain": result["evvpr_read"]["meps"] / result["plain_read"]["meps"],
         "lookup_speedup_vs_plain_bisect": result["plain_lookup"]["median_ms"] / result["evvpr_lookup"]["median_ms"],
@@ -238,7 +235,6 @@ def main() -> None:
     if args.big_events:
         targets["big_file_gb"] = result["big_write"]["file_bytes"] / 1e9
         targets["big_peak_rss_mib<1024"] = max(result["big_write"]["peak_rss_mib"], result["big_read"]["peak_rss_mib"]) < 1024
-    result["targets"] = targets
 
     w, r = result["evvpr_write"], result["evvpr_read"]
     pw, pr = result["plain_write"], result["plain_read"]
@@ -256,9 +252,15 @@ def main() -> None:
         bw, br = result["big_write"], result["big_read"]
         print(f"big uncompressed file {bw['file_bytes']/1e9:.2f} GB: write {bw['meps']:.1f} M ev/s peak "
               f"{bw['peak_rss_mib']:.0f} MiB; read {br['meps']:.1f} M ev/s peak {br['peak_rss_mib']:.0f} MiB")
-    print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in result["ratios"].items()))
+    print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
     print("targets: " + ", ".join(f"{k} {v}" for k, v in targets.items()))
-    write_json(args.json, result)
+    write_report(args.out, Path(__file__).stem, packages=("h5py", "hdf5plugin"),
+                 input={"events": n, "size_hw": SIZE, "rate_events_per_s": 10_000_000, "piece": PIECE,
+                        "small_events": args.small_events, "big_events": args.big_events},
+                 results=[{"name": name, **row} for name, row in result.items()], ratios=ratios, targets=targets,
+                 notes={"timing": "one pass per phase, each in its own process pinned to one core; write times "
+                                  "the appends and the close, not making the events; look-ups time 10 ms "
+                                  "windows from random positions"})
 
 
 if __name__ == "__main__":

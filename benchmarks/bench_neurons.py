@@ -19,7 +19,6 @@ Prints neuron-updates per second and the ratios; writes ``bench_neurons.json``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -27,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, median_time, pin_one_core, write_json  # noqa: E402
+from common import argument_parser, measure, pin_one_core, write_report  # noqa: E402
 
 DT = 0.001
 
@@ -113,7 +112,7 @@ def _snntorch(model_name: str, currents: np.ndarray, v0: np.ndarray):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--neurons", type=int, default=10_000)
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--repeat", type=int, default=5)
@@ -124,7 +123,7 @@ def main() -> None:
     currents = rng.uniform(-0.5, 6.0, (args.steps, args.neurons)).astype(np.float32)
     v0 = rng.uniform(0, 1, args.neurons).astype(np.float32)
     updates = args.steps * args.neurons
-    results = {}
+    results, ratios = [], {}
     for model_name in ("spiking_relu", "lif"):
         scale = 100.0 if model_name == "spiking_relu" else 1.0  # ReLU: 0 to 600 Hz
         cur = currents * np.float32(scale)
@@ -132,24 +131,22 @@ def main() -> None:
         for peer, make in (("evvpr", _evvpr), ("nengo", _nengo), ("snntorch", _snntorch)):
             fn = make(model_name, cur, v0)
             counts[peer] = fn()
-            seconds = median_time(fn, repeat=args.repeat, warmup=1)
-            row[peer] = {"seconds": seconds, "neuron_updates_per_s": updates / seconds,
-                         "spikes": float(counts[peer].sum())}
-        row["nengo_counts_equal"] = bool(np.array_equal(counts["evvpr"], counts["nengo"]))
-        row["speedup_vs_nengo"] = row["nengo"]["seconds"] / row["evvpr"]["seconds"]
-        row["speedup_vs_snntorch"] = row["snntorch"]["seconds"] / row["evvpr"]["seconds"]
-        results[model_name] = row
+            timing = measure(fn, repeat=args.repeat)
+            row[peer] = timing.row(peer, group=model_name, neuron_updates_per_s=updates / timing.median_s,
+                                   spikes=float(counts[peer].sum()))
+        row["nengo"]["counts_equal_evvpr"] = equal = bool(np.array_equal(counts["evvpr"], counts["nengo"]))
+        for peer in ("nengo", "snntorch"):
+            ratios[f"{model_name}: speedup_vs_{peer}"] = row[peer]["median_s"] / row["evvpr"]["median_s"]
+        results.extend(row.values())
         print(f"{model_name:>13}: evvpr {row['evvpr']['neuron_updates_per_s'] / 1e6:8.1f} M/s | "
               f"nengo {row['nengo']['neuron_updates_per_s'] / 1e6:6.1f} M/s "
-              f"(x{row['speedup_vs_nengo']:.1f}, counts equal: {row['nengo_counts_equal']}) | "
+              f"(x{ratios[f'{model_name}: speedup_vs_nengo']:.1f}, counts equal: {equal}) | "
               f"snntorch {row['snntorch']['neuron_updates_per_s'] / 1e6:6.1f} M/s "
-              f"(x{row['speedup_vs_snntorch']:.1f})")
-    write_json(Path(__file__).with_suffix(".json"), {
-        "benchmark": "neuron step throughput, one core, float32",
-        "input": {"neurons": args.neurons, "steps": args.steps, "dt_s": DT, "repeat": args.repeat},
-        "machine": machine(("jax", "jaxlib", "nengo", "torch", "snntorch")),
-        "results": results,
-    })
+              f"(x{ratios[f'{model_name}: speedup_vs_snntorch']:.1f})")
+    write_report(args.out, Path(__file__).stem, packages=("jax", "jaxlib", "nengo", "torch", "snntorch"),
+                 input={"neurons": args.neurons, "steps": args.steps, "dt_s": DT, "repeat": args.repeat,
+                        "dtype": "float32", "threads": 1},
+                 results=results, ratios=ratios)
 
 
 if __name__ == "__main__":

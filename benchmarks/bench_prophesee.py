@@ -16,9 +16,6 @@ expelliarmus through ``Wizard.read()`` (the whole file into one array).
 
 from __future__ import annotations
 
-import argparse
-import os
-import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -26,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, median_time, pin_one_core, write_json  # noqa: E402
+from common import argument_parser, load_average, measure_each, pin_one_core, write_report  # noqa: E402
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 SAMPLES = {
@@ -54,7 +51,8 @@ def tile(src: Path, dst: Path, version: str, copies: int) -> None:
             f.write(copy.tobytes())
 
 
-def run(version: str, path: Path, size, repeat: int) -> dict:
+def run(version: str, path: Path, size, repeat: int) -> list[dict]:
+    """One row per decoder of the tiled ``path``."""
     import faery.extension as fe
     from expelliarmus import Wizard
 
@@ -86,40 +84,23 @@ def run(version: str, path: Path, size, repeat: int) -> dict:
         counts["expelliarmus"] = len(wizard.read())
 
     decoders = {"evvpr": evvpr_decode, "faery": faery_decode, "expelliarmus": expelliarmus_decode}
-    # round robin, so that changes in the machine's load reach every decoder alike
-    samples: dict[str, list[float]] = {name: [] for name in decoders}
-    for fn in decoders.values():
-        fn()  # warm-up: numba compilation, page cache
-    for _ in range(repeat):
-        for name, fn in decoders.items():
-            samples[name].append(median_time(fn, repeat=1, warmup=0))
-    times = {name: statistics.median(values) for name, values in samples.items()}
-    n = counts["evvpr"]
-    assert counts["faery"] == n, counts  # expelliarmus is checked for counts too, not times
-    rates = {name: counts[name] / t / 1e6 for name, t in times.items()}
-    return {
-        "events": n,
-        "file_bytes": path.stat().st_size,
-        "counts": counts,
-        "median_s": times,
-        "mev_per_s": rates,
-        "evvpr_over_faery": rates["evvpr"] / rates["faery"],
-        "evvpr_over_expelliarmus": rates["evvpr"] / rates["expelliarmus"],
-    }
+    timings = measure_each(decoders, repeat=repeat)  # the warm-up round: numba compilation, page cache
+    assert counts["faery"] == counts["evvpr"], counts  # expelliarmus is checked for counts too, not times
+    return [t.row(name, group=version, events=counts[name], mev_per_s=counts[name] / t.median_s / 1e6)
+            for name, t in timings.items()]
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--events", type=int, default=30_000_000, help="events per tiled file (about)")
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--out", type=Path, default=Path(__file__).with_suffix(".json"))
     args = parser.parse_args()
     pin_one_core()
+    from evvpr.events import SensorSize
     from evvpr.io.prophesee import open_evt2, open_evt3
     from evvpr.io.source import gather
-    from evvpr.events import SensorSize
 
-    results = {}
+    results, files, ratios = [], {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for version, (name, size) in SAMPLES.items():
             src = REAL / name
@@ -131,23 +112,25 @@ def main() -> None:
             copies = max(1, round(args.events / per_copy))
             path = Path(tmp) / f"{version}.raw"
             tile(src, path, version, copies)
-            result = run(version, path, size, args.repeat)
-            result.update({"sample": name, "copies": copies})
-            results[version] = result
-            rates = result["mev_per_s"]
+            rows = {row["name"]: row for row in run(version, path, size, args.repeat)}
+            results.extend(rows.values())
+            files[version] = {"sample": name, "copies": copies, "events": rows["evvpr"]["events"],
+                              "file_bytes": path.stat().st_size}
+            rates = {k: row["mev_per_s"] for k, row in rows.items()}
+            for peer in ("faery", "expelliarmus"):
+                ratios[f"{version}: evvpr_over_{peer}"] = rates["evvpr"] / rates[peer]
             print(
-                f"{version}: {result['events'] / 1e6:.1f} M events, {result['file_bytes'] / 2**20:.0f} MiB | "
+                f"{version}: {files[version]['events'] / 1e6:.1f} M events, "
+                f"{files[version]['file_bytes'] / 2**20:.0f} MiB | "
                 + " | ".join(f"{k} {v:.1f} M ev/s" for k, v in rates.items())
-                + f" | evvpr/faery {result['evvpr_over_faery']:.2f}x, "
-                f"evvpr/expelliarmus {result['evvpr_over_expelliarmus']:.2f}x"
+                + f" | evvpr/faery {ratios[f'{version}: evvpr_over_faery']:.2f}x, "
+                f"evvpr/expelliarmus {ratios[f'{version}: evvpr_over_expelliarmus']:.2f}x"
             )
-    write_json(args.out, {
-        "benchmark": "prophesee RAW decoding, one core",
-        "machine": machine(("numba", "faery", "expelliarmus")),
-        "repeat": args.repeat,
-        "load_average_1_5_15min": [round(v, 2) for v in os.getloadavg()],  # other work on the machine
-        "results": results,
-    })
+    write_report(args.out, Path(__file__).stem, packages=("numba", "faery", "expelliarmus"),
+                 input={"events_per_file": args.events, "repeat": args.repeat, "threads": 1, "files": files},
+                 results=results, ratios=ratios,
+                 notes={"timing": "round robin over the decoders after one warm-up round",
+                        "load_average": load_average()})
 
 
 if __name__ == "__main__":

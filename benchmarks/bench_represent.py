@@ -35,20 +35,15 @@ import os
 for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
-import argparse
-import json
-import statistics
-import time
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import numba
 import numpy as np
 
-import sys
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, pin_one_core  # noqa: E402
+from common import argument_parser, load_average, measure, pin_one_core, write_report  # noqa: E402
 
 from evvpr.denoise import (
     background_activity_filter,
@@ -73,23 +68,6 @@ def make_stream(n: int, t0: int, span: int, seed: int) -> Events:
     y = rng.integers(0, SIZE.height, n, dtype=np.uint16)
     p = (rng.integers(0, 2, n, dtype=np.int8) * 2 - 1).astype(np.int8)
     return Events(t, x, y, p, SIZE)
-
-
-def timeit(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
-    """Median CPU seconds of this thread and median wall seconds, after one warm-up run.
-
-    Every method here runs on this one thread, so its CPU time is the time it takes
-    on an idle core; unlike wall time it does not grow when other processes share
-    the core. Both are recorded.
-    """
-    fn()  # warm-up (and numba compilation)
-    cpu, wall = [], []
-    for _ in range(repeat):
-        c, w = time.thread_time(), time.perf_counter()
-        fn()
-        cpu.append(time.thread_time() - c)
-        wall.append(time.perf_counter() - w)
-    return statistics.median(cpu), statistics.median(wall)
 
 
 # ------------------------------------------------------------ baselines
@@ -151,18 +129,16 @@ def voxel_add_at(ev: Events, t0: int, t1: int) -> np.ndarray:
 
 # ---------------------------------------------------------------- main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--events", type=int, default=10_000_000)
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--tonic-repeat", type=int, default=3)
     parser.add_argument("--tonic-filter-events", type=int, default=200_000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--output", type=Path, default=Path(__file__).with_suffix(".json"))
     args = parser.parse_args()
 
     pin_one_core()
     numba.set_num_threads(1)
-    import tonic
     import tonic.functional as tf
     from tonic.transforms import ToFrame, ToVoxelGrid
 
@@ -199,19 +175,17 @@ def main() -> None:
         voxel_add_at(ev, t0, t1), voxel_grid_bilinear(ev, bins=BINS, t0_us=t0, t1_us=t1), rtol=1e-4, atol=1e-3
     )
 
-    results: dict[str, dict[str, float]] = {}
+    results: dict[str, dict[str, dict]] = {}
 
     def record(group: str, name: str, fn: Callable[[], object], n_events: int, repeat: int) -> None:
-        seconds, wall = timeit(fn, repeat)
-        results.setdefault(group, {})[name] = {
-            "seconds": seconds,
-            "wall_seconds": wall,
-            "events": n_events,
-            "mev_per_s": n_events / seconds / 1e6,
-        }
+        # Every method runs on this one thread: its thread CPU time is the time it takes on an
+        # idle core, and unlike wall time does not grow when other processes share the core.
+        t = measure(fn, repeat=repeat, clock="thread")  # the warm-up compiles numba kernels
+        results.setdefault(group, {})[name] = t.row(name, group=group, events=n_events,
+                                                    mev_per_s=n_events / t.median_s / 1e6)
         print(
-            f"{group:13s} {name:24s} {seconds * 1e3:9.2f} ms cpu {wall * 1e3:9.2f} ms wall "
-            f"{n_events / seconds / 1e6:8.1f} M events/s",
+            f"{group:13s} {name:24s} {t.median_s * 1e3:9.2f} ms cpu {t.wall_s * 1e3:9.2f} ms wall "
+            f"{n_events / t.median_s / 1e6:8.1f} M events/s",
             flush=True,
         )
 
@@ -259,7 +233,7 @@ def main() -> None:
     record("denoise_small", "tonic denoise", lambda: tf.denoise_numpy(tonic_part, filter_time=2000), m, 1)
 
     def ratio(group: str, a: str, b: str) -> float:
-        return results[group][b]["seconds"] / results[group][a]["seconds"]
+        return results[group][b]["median_s"] / results[group][a]["median_s"]
 
     ratios = {
         "image: evvpr / tonic.ToFrame": ratio("image", "evvpr", "tonic.ToFrame"),
@@ -287,20 +261,9 @@ def main() -> None:
     }
     print("targets:", ", ".join(f"{k}: {'met' if v else 'MISSED'}" for k, v in targets.items()))
 
-    import evvpr
-
-    report = {
-        "benchmark": "bench_represent",
-        "machine": {**machine(("numba", "tonic")), "numba_threads": numba.get_num_threads()},
-        "versions": {
-            "evvpr": evvpr.__version__,
-            "numpy": np.__version__,
-            "numba": numba.__version__,
-            "tonic": tonic.__version__,
-        },
-        "timing": "median thread CPU seconds after one warm-up (wall seconds recorded too)",
-        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "input": {
+    write_report(
+        args.out, Path(__file__).stem, packages=("numba", "tonic"),
+        input={
             "events": n,
             "sensor": str(SIZE),
             "window_us": [t0, t1],
@@ -310,13 +273,13 @@ def main() -> None:
             "repeat": r,
             "tonic_repeat": tr,
             "seed": args.seed,
+            "numba_threads": numba.get_num_threads(),
         },
-        "results": results,
-        "speedups": ratios,
-        "targets_met": targets,
-    }
-    args.output.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.output}")
+        results=[row for group in results.values() for row in group.values()],
+        ratios=ratios,
+        targets=targets,
+        notes={"load_average": load_average()},
+    )
 
 
 if __name__ == "__main__":

@@ -19,10 +19,7 @@ CPU time is recorded too because the machine may be shared.
 
 from __future__ import annotations
 
-import argparse
 import math
-import os
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -30,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, pin_one_core, write_json  # noqa: E402
+from common import argument_parser, load_average, measure, pin_one_core, write_report  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 VIDEO = ROOT.parent / "shared" / "data" / "real" / "drive_346x260.mp4"
@@ -98,18 +95,6 @@ def inputs(n_frames: int):
     return {"drive": (drive, 40_000), "translate": (translate, 1_000)}, decode_fps
 
 
-# ------------------------------------------------------------------ timing
-def timed(fn, repeat: int):
-    fn()  # warm-up (and numba cache load)
-    wall, cpu, out = [], [], None
-    for _ in range(repeat):
-        c0, w0 = time.process_time(), time.perf_counter()
-        out = fn()
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-    return statistics.median(wall), statistics.median(cpu), out
-
-
 def run_ours(frames, dt_us, preset_name):
     from evvpr.events import SensorSize
     from sim import EventSimulator, preset
@@ -131,56 +116,52 @@ def run_numpy(frames, dt_us):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--json", default=str(Path(__file__).with_suffix(".json")))
     args = parser.parse_args()
     if not VIDEO.is_file():
         sys.exit(f"needs {VIDEO}")
     pin_one_core()
     seqs, decode_fps = inputs(args.frames)
-    result = {
-        "benchmark": "bench_sim",
-        "machine": machine(("numba", "opencv-python-headless")),
-        "load_average_at_start": os.getloadavg(),
-        "input": {"size_hw": [260, 346], "frames": args.frames, "video": "drive_346x260.mp4",
-                  "sequences": {"drive": "9 real frames forward/backward, 25 fps",
-                                "translate": "first frame moving 0.5 px/frame, 1 kHz"},
-                  "video_decode_fps": decode_fps},
-        "runs": {},
-    }
-    print(f"346x260, {args.frames} frames, one core, median of {args.repeat} (load {os.getloadavg()[0]:.1f})")
+    load = load_average()
+    results, ratios = [], {}
+    print(f"346x260, {args.frames} frames, one core, median of {args.repeat} (load {load[0]:.1f})")
     for name, (frames, dt) in seqs.items():
         rows = {}
         for label, fn in (("numpy_ideal", lambda f=frames, d=dt: run_numpy(f, d)),
                           ("evvpr_ideal", lambda f=frames, d=dt: run_ours(f, d, "ideal")),
                           ("evvpr_noisy", lambda f=frames, d=dt: run_ours(f, d, "noisy"))):
-            wall, cpu, n = timed(fn, args.repeat)
-            rows[label] = {"events": n, "wall_s": wall, "cpu_s": cpu, "fps": len(frames) / wall,
-                           "meps": n / wall / 1e6, "fps_cpu": len(frames) / cpu, "meps_cpu": n / cpu / 1e6}
-            r = rows[label]
+            n = fn()  # the warm-up (and numba cache load); every run makes the same events
+            t = measure(fn, repeat=args.repeat, warmup=0)
+            wall, cpu = t.wall_s, t.cpu_s
+            rows[label] = r = t.row(label, group=name, events=n, fps=len(frames) / wall, meps=n / wall / 1e6,
+                                    fps_cpu=len(frames) / cpu, meps_cpu=n / cpu / 1e6)
             print(f"{name:9s} {label:12s} {n:>10,} events  {r['fps']:8.0f} frames/s  {r['meps']:6.1f} M ev/s"
                   f"   (cpu: {r['fps_cpu']:6.0f} frames/s, {r['meps_cpu']:5.1f} M ev/s)")
         if rows["numpy_ideal"]["events"] != rows["evvpr_ideal"]["events"]:
             raise SystemExit(f"{name}: numpy baseline and evvpr disagree on the event count")
         ideal, noisy, base = rows["evvpr_ideal"], rows["evvpr_noisy"], rows["numpy_ideal"]
-        rows["ratios"] = {"ideal_vs_numpy_fps": ideal["fps"] / base["fps"],
-                          "noisy_vs_numpy_fps": noisy["fps"] / base["fps"],
-                          "noisy_vs_ideal_fps": noisy["fps"] / ideal["fps"],
-                          "ideal_fps_vs_target": ideal["fps"] / TARGET_FPS,
-                          "ideal_meps_vs_target": ideal["meps"] / TARGET_MEPS,
-                          "noisy_fps_vs_half_target": noisy["fps"] / (TARGET_FPS / 2)}
-        print(f"{name:9s} ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in rows["ratios"].items()))
-        result["runs"][name] = rows
-    t = result["runs"]["translate"]
-    result["targets"] = {
-        "ideal_fps>=1200": t["evvpr_ideal"]["fps"] >= TARGET_FPS,
-        "ideal_meps>=20": t["evvpr_ideal"]["meps"] >= TARGET_MEPS,
-        "noisy_fps>=600": t["evvpr_noisy"]["fps"] >= TARGET_FPS / 2,
-    }
-    print("targets (translate): " + ", ".join(f"{k} {v}" for k, v in result["targets"].items()))
-    write_json(args.json, result)
+        mine = {"ideal_vs_numpy_fps": ideal["fps"] / base["fps"],
+                "noisy_vs_numpy_fps": noisy["fps"] / base["fps"],
+                "noisy_vs_ideal_fps": noisy["fps"] / ideal["fps"],
+                "ideal_fps_vs_target": ideal["fps"] / TARGET_FPS,
+                "ideal_meps_vs_target": ideal["meps"] / TARGET_MEPS,
+                "noisy_fps_vs_half_target": noisy["fps"] / (TARGET_FPS / 2)}
+        print(f"{name:9s} ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in mine.items()))
+        ratios.update({f"{name}: {k}": v for k, v in mine.items()})
+        results.extend(rows.values())
+        if name == "translate":
+            targets = {"ideal_fps>=1200": ideal["fps"] >= TARGET_FPS, "ideal_meps>=20": ideal["meps"] >= TARGET_MEPS,
+                       "noisy_fps>=600": noisy["fps"] >= TARGET_FPS / 2}
+    print("targets (translate): " + ", ".join(f"{k} {v}" for k, v in targets.items()))
+    write_report(args.out, Path(__file__).stem, packages=("numba", "opencv-python-headless"),
+                 input={"size_hw": [260, 346], "frames": args.frames, "repeat": args.repeat,
+                        "video": "drive_346x260.mp4",
+                        "sequences": {"drive": "9 real frames forward/backward, 25 fps",
+                                      "translate": "first frame moving 0.5 px/frame, 1 kHz"}},
+                 results=results, ratios=ratios, targets=targets,
+                 notes={"video_decode_fps": decode_fps, "load_average_at_start": load})
 
 
 if __name__ == "__main__":

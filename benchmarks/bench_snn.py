@@ -3,12 +3,12 @@
 Same input for every method in one run: a tensor of 10 bins at 346x260 with the
 network's channels per bin (two, OFF and ON, for the shipped polarity network; Poisson
 counts scaled to [0, 255], as :func:`evvpr.represent.polarity_tensor` makes them),
-normalised once by :func:`evvpr.snn.network.prepare_input`. Measured:
+normalised once by :func:`evvpr.snn.presentation.prepare_input`. Measured:
 
 - ``jax_snn``: the converted network (``evreconnet-c`` weights, or random weights
   of the same architecture when no checkpoint is shipped; weights do not change the
   speed), spiking rectified-linear neurons, 10 ms synapses, ``--steps`` steps per
-  bin, jitted (``evvpr.snn.network.simulate``, the compiled loop is reused);
+  bin, jitted (``evvpr.snn.simulation.simulate``, the compiled loop is reused);
 - ``snntorch``: the same network written with snntorch (``snntorch.Leaky`` with
   ``beta = 1``, threshold 1, reset by subtraction, fed ``relu(s x) dt`` per step:
   the integrate-and-fire neuron of nengo's ``SpikingRectifiedLinear`` up to its
@@ -49,10 +49,7 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS", "OPENBLA
     os.environ[_var] = "1"
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 
-import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -61,18 +58,12 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-from common import machine, pin_one_core, write_json
+from common import argument_parser, measure, pin_one_core, write_report  # noqa: E402
 
 
-def timed(fn, repeat: int) -> dict:
-    fn()  # warm-up (and compilation)
-    cpu, wall = [], []
-    for _ in range(repeat):
-        c0, w0 = time.process_time(), time.perf_counter()
-        fn()
-        cpu.append(time.process_time() - c0)
-        wall.append(time.perf_counter() - w0)
-    return {"cpu_s": statistics.median(cpu), "wall_s": statistics.median(wall), "runs": repeat}
+def timed(fn, repeat: int):
+    """:func:`common.measure` in process CPU seconds; the warm-up compiles."""
+    return measure(fn, repeat=repeat, clock="cpu")
 
 
 def snntorch_network(net, model):
@@ -81,7 +72,7 @@ def snntorch_network(net, model):
     import torch
     import torch.nn.functional as F
 
-    from evvpr.snn import network as nw
+    from evvpr.snn.ops import Concat, Conv, ConvTranspose, CropTo, Neurons, PadTo, Pool
 
     cfg = net.config
     a = float(np.exp(-cfg.dt / cfg.synapse_tau))
@@ -91,23 +82,23 @@ def snntorch_network(net, model):
     def step(x, state):
         bufs = {"input": x}
         for op in net.program:
-            if isinstance(op, (nw.Conv, nw.ConvTranspose)):
+            if isinstance(op, (Conv, ConvTranspose)):
                 out = model.get_submodule(op.name)(bufs[op.src])
-            elif isinstance(op, nw.Neurons):
+            elif isinstance(op, Neurons):
                 s = scales[op.name]
                 mem, syn = state[op.name]
                 spk, mem = neurons[op.name](F.relu(bufs[op.src] * s) * cfg.dt, mem)
                 syn = a * syn + (1 - a) * (spk / (s * cfg.dt))
                 state[op.name] = (mem, syn)
                 out = syn
-            elif isinstance(op, nw.Pool):
+            elif isinstance(op, Pool):
                 out = F.max_pool2d(bufs[op.src], op.kernel, op.stride, op.padding)
-            elif isinstance(op, nw.Concat):
+            elif isinstance(op, Concat):
                 out = torch.cat([bufs[s] for s in op.srcs], dim=1)
-            elif isinstance(op, nw.PadTo):
+            elif isinstance(op, PadTo):
                 v = bufs[op.src]
                 out = F.pad(v, (0, (-v.shape[3]) % op.multiple, 0, (-v.shape[2]) % op.multiple))
-            elif isinstance(op, nw.CropTo):
+            elif isinstance(op, CropTo):
                 like = bufs[op.like]
                 out = bufs[op.src][..., : like.shape[2], : like.shape[3]]
             bufs[op.name] = out
@@ -175,7 +166,7 @@ def train_steps(net, model, x, repeat: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--steps", type=int, default=10, help="steps per bin")
     parser.add_argument("--bins", type=int, default=10)
     parser.add_argument("--repeat", type=int, default=3)
@@ -189,7 +180,8 @@ def main() -> None:
     from converters import ConvertConfig, convert
     from evvpr.edges.registry import SHIPPED_WEIGHTS
     from evvpr.edges.unet import UNetConfig, build_unet
-    from evvpr.snn.network import prepare_input, simulate
+    from evvpr.snn.presentation import prepare_input
+    from evvpr.snn.simulation import simulate
 
     weights = "random (seed 0)"
     if SHIPPED_WEIGHTS.with_name(SHIPPED_WEIGHTS.name + ".safetensors").is_file():
@@ -236,22 +228,23 @@ def main() -> None:
     small_torch = snntorch_network(small_net, small)(
         torch.from_numpy(np.transpose(np.asarray(xs), (0, 1, 4, 2, 3)).copy()), 30).numpy()
     small_gap = float(np.abs(small_jax - small_torch).max())
-    results = {"jax_snn": timed(jax_run, args.repeat), "snntorch": timed(torch_run, max(1, args.repeat - 1)),
+    timings = {"jax_snn": timed(jax_run, args.repeat), "snntorch": timed(torch_run, max(1, args.repeat - 1)),
                "cnn": timed(cnn_run, max(5, args.repeat)), **train_steps(net, model, x, args.repeat)}
-    per_step = results["jax_snn"]["cpu_s"] / steps
+    cpu = {name: t.cpu_s for name, t in timings.items()}
+    per_step = cpu["jax_snn"] / steps
     ratios = {
-        "snntorch_over_jax": results["snntorch"]["cpu_s"] / results["jax_snn"]["cpu_s"],
-        "train_scan_over_unrolled": results["train_jax_scan"]["cpu_s"] / results["train_jax_unrolled"]["cpu_s"],
-        "train_snntorch_over_jax_unrolled": results["train_snntorch"]["cpu_s"] / results["train_jax_unrolled"]["cpu_s"],
-        "jax_step_over_cnn_forward": per_step / results["cnn"]["cpu_s"],
-        "jax_inference_over_cnn_forward": results["jax_snn"]["cpu_s"] / results["cnn"]["cpu_s"],
+        "snntorch_over_jax": cpu["snntorch"] / cpu["jax_snn"],
+        "train_scan_over_unrolled": cpu["train_jax_scan"] / cpu["train_jax_unrolled"],
+        "train_snntorch_over_jax_unrolled": cpu["train_snntorch"] / cpu["train_jax_unrolled"],
+        "jax_step_over_cnn_forward": per_step / cpu["cnn"],
+        "jax_inference_over_cnn_forward": cpu["jax_snn"] / cpu["cnn"],
     }
     targets = {
         "jax_at_least_2x_faster_than_snntorch": ratios["snntorch_over_jax"] >= 2.0,
         "jax_step_within_1.5x_of_cnn_forward": ratios["jax_step_over_cnn_forward"] <= 1.5,
     }
-    for name, r in results.items():
-        print(f"{name:10s} cpu {r['cpu_s'] * 1e3:10.1f} ms   wall {r['wall_s'] * 1e3:10.1f} ms")
+    for name, t in timings.items():
+        print(f"{name:10s} cpu {t.cpu_s * 1e3:10.1f} ms   wall {t.wall_s * 1e3:10.1f} ms")
     print(f"per simulated step (jax): {per_step * 1e3:.2f} ms CPU over {steps} steps")
     for name, value in ratios.items():
         print(f"{name}: {value:.2f}")
@@ -259,23 +252,25 @@ def main() -> None:
         print(f"target {name}: {'met' if ok else 'MISSED'}")
     print(f"max |logit(jax) - logit(snntorch)| = {diff:.3g}; pixels within 0.05: {close:.1%}; "
           f"with inputs / 20: {quiet_gap:.3g}; small U-Net, zero biases: {small_gap:.3g}")
-    write_json(HERE / "bench_snn.json", {
-        "benchmark": "bench_snn",
-        "machine": machine(("jax", "jaxlib", "torch", "snntorch")),
-        "input": {"height": h, "width": w, "bins": args.bins, "steps_per_bin": args.steps, "steps": steps,
-                  "batch": 1, "weights": weights, "neuron": net.config.neuron, "synapse_tau_s": net.config.synapse_tau,
-                  "max_rate_hz": net.config.max_rate, "threads": 1},
-        "results": results,
-        "per_step_cpu_s": per_step,
-        "ratios": ratios,
-        "targets": targets,
-        "max_abs_logit_diff_jax_vs_snntorch": diff,
-        "fraction_of_pixels_within_0.05_jax_vs_snntorch": close,
-        "max_abs_logit_diff_inputs_over_20": quiet_gap,
-        "max_abs_logit_diff_small_unet_zero_biases": small_gap,
-        "note": ("snntorch.Leaky emits at most one spike per step; nengo's SpikingRectifiedLinear several. "
-                 "The JAX network computes its first convolution once per held bin, the snntorch loop every step"),
-    })
+    write_report(
+        args.out, Path(__file__).stem, packages=("jax", "jaxlib", "torch", "snntorch"),
+        input={"height": h, "width": w, "bins": args.bins, "steps_per_bin": args.steps, "steps": steps,
+               "batch": 1, "weights": weights, "neuron": net.config.neuron, "synapse_tau_s": net.config.synapse_tau,
+               "max_rate_hz": net.config.max_rate, "threads": 1, "repeat": args.repeat},
+        results=[t.row(name, **({"per_step_cpu_s": per_step} if name == "jax_snn" else {}))
+                 for name, t in timings.items()],
+        ratios=ratios,
+        targets=targets,
+        notes={
+            "max_abs_logit_diff_jax_vs_snntorch": diff,
+            "fraction_of_pixels_within_0.05_jax_vs_snntorch": close,
+            "max_abs_logit_diff_inputs_over_20": quiet_gap,
+            "max_abs_logit_diff_small_unet_zero_biases": small_gap,
+            "note": ("snntorch.Leaky emits at most one spike per step; nengo's SpikingRectifiedLinear several. "
+                     "The JAX network computes its first convolution once per held bin, the snntorch loop every "
+                     "step"),
+        },
+    )
     _ = jax
 
 

@@ -36,9 +36,7 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import os
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -46,22 +44,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine, write_json  # noqa: E402
+from common import argument_parser, load_average, measure, write_report  # noqa: E402
 
 
-def timed(fn, *, repeat: int, warmup: int = 1, threads: int = 1) -> dict:
-    for _ in range(warmup):
-        fn()
-    cpu, wall = [], []
-    for _ in range(repeat):
-        c0, w0 = time.process_time(), time.perf_counter()
-        fn()
-        cpu.append((time.process_time() - c0) / threads)
-        wall.append(time.perf_counter() - w0)
-    return {"cpu_s": statistics.median(cpu), "wall_s": statistics.median(wall)}
-
-
-def extraction(args) -> dict:
+def extraction(args) -> tuple[list[dict], dict[str, float]]:
+    """Rows of the descriptors and the backbone, and the NetVLAD / backbone time ratio."""
     import torch
 
     from evvpr.vpr.netvlad import preprocess, vgg16_backbone
@@ -73,10 +60,10 @@ def extraction(args) -> dict:
         images = rng.integers(0, 256, (n, 260, 346), dtype=np.uint8)
         d = load_descriptor(name)
         d.fit(images, rng=rng)
-        t = timed(lambda: d(images), repeat=args.repeat, threads=args.threads)
-        out[name] = {"images": n, "batch_size": d.batch_size, "dimension": d.dimension,
-                     "input": list(d.config.input_size or (260, 346)),
-                     "images_per_s_cpu": n / t["cpu_s"], "images_per_s_wall": n / t["wall_s"], **t}
+        t = measure(lambda: d(images), repeat=args.repeat, threads=args.threads)
+        out[name] = t.row(name, group="extraction_346x260", images=n, batch_size=d.batch_size,
+                          dimension=d.dimension, input=list(d.config.input_size or (260, 346)),
+                          images_per_s_cpu=n / t.cpu_s, images_per_s_wall=n / t.wall_s)
         print(f"{name:14s} {out[name]['images_per_s_wall']:8.2f} images/s (wall), "
               f"{out[name]['images_per_s_cpu']:8.2f} (cpu), d={d.dimension}")
     backbone = vgg16_backbone().eval()
@@ -87,14 +74,14 @@ def extraction(args) -> dict:
         with torch.inference_mode():
             backbone(x)
 
-    t = timed(bare, repeat=args.repeat, threads=args.threads)
-    out["vgg16-backbone (peer)"] = {"images": 4, "images_per_s_cpu": 4 / t["cpu_s"],
-                                    "images_per_s_wall": 4 / t["wall_s"], **t}
-    out["ratio_netvlad_over_backbone_wall"] = out["vgg16-backbone (peer)"]["images_per_s_wall"] / \
-        out["netvlad"]["images_per_s_wall"]
-    print(f"{'vgg16 backbone':14s} {out['vgg16-backbone (peer)']['images_per_s_wall']:8.2f} images/s (wall); "
-          f"netvlad takes {out['ratio_netvlad_over_backbone_wall']:.2f}x the backbone alone")
-    return out
+    t = measure(bare, repeat=args.repeat, threads=args.threads)
+    peer = "vgg16-backbone (peer)"
+    out[peer] = t.row(peer, group="extraction_346x260", images=4, images_per_s_cpu=4 / t.cpu_s,
+                      images_per_s_wall=4 / t.wall_s)
+    ratio = out[peer]["images_per_s_wall"] / out["netvlad"]["images_per_s_wall"]
+    print(f"{'vgg16 backbone':14s} {out[peer]['images_per_s_wall']:8.2f} images/s (wall); "
+          f"netvlad takes {ratio:.2f}x the backbone alone")
+    return list(out.values()), {"extraction: netvlad_over_backbone_wall": ratio}
 
 
 def clustered(rng, n: int, d: int, centres: np.ndarray, noise: float = 0.3) -> np.ndarray:
@@ -108,6 +95,7 @@ def clustered(rng, n: int, d: int, centres: np.ndarray, noise: float = 0.3) -> n
 
 
 def matching(args) -> list[dict]:
+    """One row per database and method: per-query latency, build time, Recall@1 loss."""
     import faiss
 
     from evvpr.vpr.match import make_index, search
@@ -124,24 +112,27 @@ def matching(args) -> list[dict]:
         pick = rng.choice(n, args.queries, replace=False)
         q = db[pick] + (0.2 / np.sqrt(d)) * rng.standard_normal((args.queries, d), dtype=np.float32)
         q /= np.linalg.norm(q, axis=1, keepdims=True)
-        row = {"dimension": d, "database": n, "queries": args.queries, "methods": {}}
+        case = {"group": "matching", "dimension": d, "database": n, "queries": args.queries}
+        methods = {}  # each row's timing: the batch of queries, wall time per query
         t0 = time.perf_counter()
         exact_index = make_index(db)
         build = time.perf_counter() - t0
         exact = search(q, exact_index, k=1).best
         reps = max(1, args.repeat if n <= 100_000 else 2)
-        t = timed(lambda: search(q, exact_index, k=1), repeat=reps, threads=args.threads)
-        single = timed(lambda: search(q[:1], exact_index, k=1), repeat=reps, threads=args.threads)
-        row["methods"]["faiss exact"] = {"build_s": build, "per_query_ms": 1e3 * t["wall_s"] / args.queries,
-                                         "single_query_ms": 1e3 * single["wall_s"], "recall_at_1_loss": 0.0}
+        t = measure(lambda: search(q, exact_index, k=1), repeat=reps, threads=args.threads)
+        single = measure(lambda: search(q[:1], exact_index, k=1), repeat=reps, threads=args.threads)
+        methods["faiss exact"] = t.row("faiss exact", **case, build_s=build,
+                                       per_query_ms=1e3 * t.wall_s / args.queries,
+                                       single_query_ms=1e3 * single.wall_s, recall_at_1_loss=0.0)
 
         def brute():
             return np.argmax(q @ db.T, axis=1)
 
-        t = timed(brute, repeat=reps, threads=args.threads)
+        t = measure(brute, repeat=reps, threads=args.threads)
         agree = float(np.mean(brute() == exact))
-        row["methods"]["numpy brute force (peer)"] = {"per_query_ms": 1e3 * t["wall_s"] / args.queries,
-                                                      "agreement_with_faiss": agree}
+        methods["numpy brute force (peer)"] = t.row("numpy brute force (peer)", **case,
+                                                    per_query_ms=1e3 * t.wall_s / args.queries,
+                                                    agreement_with_faiss=agree)
         kinds = []  # approximate indices on the 256-d descriptors (their build at 4096-d takes too long)
         if d <= 256 and n <= 100_000:
             kinds.append(("hnsw", {"hnsw_m": 32, "ef_search": 64}))
@@ -159,45 +150,39 @@ def matching(args) -> list[dict]:
                 index = make_index(db, kind=kind, **params)
             build = time.perf_counter() - t0
             found = search(q, index, k=1).best
-            t = timed(lambda: search(q, index, k=1), repeat=reps, threads=args.threads)
-            row["methods"][f"faiss {kind}"] = {"params": params, "build_s": build,
-                                               "per_query_ms": 1e3 * t["wall_s"] / args.queries,
-                                               "recall_at_1_loss": float(np.mean(found != exact))}
-        rows.append(row)
+            t = measure(lambda: search(q, index, k=1), repeat=reps, threads=args.threads)
+            methods[f"faiss {kind}"] = t.row(f"faiss {kind}", **case, params=params, build_s=build,
+                                             per_query_ms=1e3 * t.wall_s / args.queries,
+                                             recall_at_1_loss=float(np.mean(found != exact)))
+        rows.extend(methods.values())
         line = ", ".join(f"{k} {v['per_query_ms']:.3f} ms" + (f" (R@1 loss {v['recall_at_1_loss']:.3f})"
                                                                if "recall_at_1_loss" in v and k != "faiss exact"
                                                                else "")
-                         for k, v in row["methods"].items())
+                         for k, v in methods.items())
         print(f"d={d:5d} N={n:8d}: {line}")
         db = q = exact_index = None  # free the database before the next one
     return rows
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argument_parser(__file__, __doc__)
     parser.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--queries", type=int, default=100)
     parser.add_argument("--quick", action="store_true", help="small databases only (seconds)")
-    parser.add_argument("--out", type=Path, default=Path(__file__).with_suffix(".json"))
     args = parser.parse_args(argv)
     import faiss
     import torch
 
     torch.set_num_threads(args.threads)
     faiss.omp_set_num_threads(args.threads)
-    started = time.perf_counter()
-    result = {
-        "benchmark": "bench_vpr",
-        "machine": machine(("torch", "torchvision", "faiss-cpu")),
-        "threads": args.threads,
-        "repeat": args.repeat,
-        "load_average_at_start": os.getloadavg() if hasattr(os, "getloadavg") else None,
-        "extraction_346x260": extraction(args),
-        "matching": matching(args),
-    }
-    result["runtime_s"] = round(time.perf_counter() - started, 1)
-    write_json(args.out, result)
+    started, load = time.perf_counter(), load_average()
+    extracted, ratios = extraction(args)
+    matched = matching(args)
+    write_report(args.out, Path(__file__).stem, packages=("torch", "torchvision", "faiss-cpu"),
+                 input={"threads": args.threads, "repeat": args.repeat, "queries": args.queries, "quick": args.quick},
+                 results=extracted + matched, ratios=ratios,
+                 notes={"load_average_at_start": load, "runtime_s": round(time.perf_counter() - started, 1)})
     return 0
 
 
