@@ -16,7 +16,6 @@ import argparse
 import itertools
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import h5py
 import numpy as np
 
 from evvpr.io.h5 import H5Reader
+from evvpr.provenance import provenance
 from sim.scenes import Manifest, synth
 
 HERE = Path(__file__).resolve().parent
@@ -176,7 +176,7 @@ def main() -> None:
         "mean_corr_events": float(np.mean(list(corr["events"].values()))),
         "pair_corr": corr,
         "same_pose": same_pose,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+        "provenance": provenance(("opencv-python-headless", "numba")),
     }
     (HERE / "results.json").write_text(json.dumps(results, indent=1))
     print(f"world: {out} ({'built' if built else 'reused'} in {build_s:.1f} s), {len(names)} traverses x {n_places} places")

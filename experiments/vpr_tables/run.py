@@ -16,7 +16,8 @@ Table V (Ev-ReconNet-C against -S) is read from the same runs. Recall@1 is score
 within 70 m by ``evaluate``; Recall@1 within 25 m is scored from the same best matches
 (:func:`evvpr.metrics.retrieval.ground_truth`, :func:`~evvpr.metrics.retrieval.recall_at_n`).
 ``OUT/<regime>/`` holds evaluate's tables and figures; ``results.json`` beside this
-script holds the numbers, the target check, the runtime and the machine.
+script holds the numbers, the target check, the runtime and the provenance
+(:func:`evvpr.vpr.experiment.run_provenance`: git commit, machine, load average).
 
 With ``--dataset brisbane|ddd17 --root PATH`` the same evaluation runs on a local copy
 of Brisbane-Event-VPR or DDD17 (:mod:`evvpr.vpr.datasets` adapters) instead.
@@ -26,9 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
-import os
 import time
 import tomllib
 from pathlib import Path
@@ -36,115 +35,20 @@ from typing import Any
 
 import numpy as np
 
+from evvpr.vpr.experiment import (
+    add_source_arguments,
+    evaluation_sets,
+    log,
+    recall_at_1_within,
+    run_provenance,
+    table,
+    world,
+    world_name,
+    world_spec,
+)
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
-
-
-def log(message: str, started: float) -> None:
-    print(f"[{time.perf_counter() - started:7.0f} s] {message}", flush=True)
-
-
-def machine() -> dict[str, Any]:
-    """benchmarks/common.py's machine description, with the load average."""
-    spec = importlib.util.spec_from_file_location("evvpr_bench_common", ROOT / "benchmarks" / "common.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    out = module.machine(("torch", "jax", "faiss-cpu"))
-    out["load_average"] = [round(x, 2) for x in os.getloadavg()]
-    return out
-
-
-# ================================================================= worlds
-def world_spec(size: str, section: dict[str, Any]):
-    """A :class:`sim.scenes.WorldSpec`: sim.scenes' own ``size``, or ``section['base']``
-    with the other fields of ``section`` changed (``size = "reduced"``)."""
-    from sim.scenes.world import SIZES, size_spec
-
-    if size != "reduced":
-        spec = size_spec(size)
-        changes = {k: v for k, v in section.items() if k in ("window_us", "conditions")}
-    else:
-        spec = SIZES[section.get("base", "full")]
-        changes = {k: v for k, v in section.items() if k != "base"}
-    if "conditions" in changes:
-        changes["conditions"] = tuple(changes["conditions"])
-    return dataclasses.replace(spec, **changes)
-
-
-def world(folder: Path, spec, seed: int, started: float):
-    """The world of ``spec`` and ``seed`` in ``folder``: reused when its manifest records the
-    same spec and seed, (re)built otherwise."""
-    from sim.scenes import Manifest, synth
-
-    wanted = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(spec).items()}
-    if (folder / "manifest.json").is_file():
-        manifest = Manifest.load(folder)
-        if manifest.data["spec"] == wanted and manifest.data["seed"] == seed:
-            log(f"world {folder.name}: reused ({len(manifest.data['places_s_m'])} places x "
-                f"{len(manifest.traverses)} traverses)", started)
-            return manifest
-        log(f"world {folder.name}: manifest differs from the config, rebuilding", started)
-    folder.mkdir(parents=True, exist_ok=True)
-    log(f"world {folder.name}: building {len(spec.places())} places x {len(spec.conditions)} traverses", started)
-    manifest = synth(folder, size=spec, seed=seed, overwrite=True, workers=min(2, os.cpu_count() or 1))
-    log(f"world {folder.name}: built in {manifest.data['runtime_s']:.0f} s", started)
-    return manifest
-
-
-def world_name(size: str, spec, seed: int) -> str:
-    if size != "reduced":
-        return f"{size}_w{spec.window_us // 1000}ms_seed{seed}"
-    return f"r{spec.route_m:g}m_p{spec.place_spacing_m:g}m_w{spec.window_us // 1000}ms_seed{seed}"
-
-
-# ================================================================= traverses
-def synthetic_sets(cfg: dict, base: Path, size: str, started: float) -> tuple[list[dict], dict]:
-    """One evaluation set ``{name, database, queries, sampling}`` on the synthetic world."""
-    from evvpr.vpr.datasets import SamplingConfig, synthetic_traverses
-
-    w, e = cfg["world"], cfg["evaluate"]
-    spec = world_spec(size, w.get("reduced", {}))
-    folder = (base / cfg["worlds_dir"]).resolve() / world_name(size, spec, w["seed"])
-    manifest = world(folder, spec, w["seed"], started)
-    traverses = synthetic_traverses(folder)
-    info = {"folder": str(folder.relative_to(ROOT) if folder.is_relative_to(ROOT) else folder),
-            "size": size, "seed": w["seed"], "spec": manifest.data["spec"],
-            "places_per_traverse": len(manifest.data["places_s_m"]), "build_s": manifest.data["runtime_s"]}
-    return [{"name": "synthetic", "database": traverses[e["database"]],
-             "queries": [traverses[q] for q in e["queries"]], "sampling": SamplingConfig(at=e["sampling"])}], info
-
-
-def dataset_sets(cfg: dict, base: Path, kind: str, root: str | None, started: float) -> tuple[list[dict], dict]:
-    """Evaluation sets on a local copy of Brisbane-Event-VPR or DDD17."""
-    from evvpr.vpr.datasets import SamplingConfig, brisbane_traverses, ddd17_traverses
-
-    section = cfg[kind]
-    root = root or section.get("root")
-    if not root:
-        raise SystemExit(f"--dataset {kind} needs --root PATH (or [{kind}] root in the config)")
-    cache = (base / section["cache_dir"]).resolve()
-    sampling = SamplingConfig(at=section.get("sampling", "distance"), every_m=section.get("every_m", 10.0))
-    progress = lambda name: log(f"{kind}: converting {name}", started)  # noqa: E731
-    if kind == "brisbane":
-        names = [cfg["evaluate"]["database"], *cfg["evaluate"]["queries"]]
-        if not section.get("include_night", False):
-            names = [n for n in names if n != "night"]
-        traverses = brisbane_traverses(root, cache, names=names, config=section.get("config") or None,
-                                       include_night=section.get("include_night", False), progress=progress)
-        sets = [{"name": "brisbane", "database": traverses[names[0]],
-                 "queries": [traverses[n] for n in names[1:]], "sampling": sampling}]
-    else:
-        pairs = ddd17_traverses(root, cache, sets=section.get("sets", ("set1", "set2")), progress=progress)
-        sets = [{"name": f"ddd17_{key}", "database": db, "queries": [q], "sampling": sampling}
-                for key, (db, q) in pairs.items()]
-    return sets, {"dataset": kind, "root": str(root), "cache_dir": str(cache)}
-
-
-def evaluation_sets(cfg: dict, base: Path, args, started: float) -> tuple[list[dict], dict]:
-    kind = args.dataset or cfg["dataset"]["kind"]
-    if kind == "synthetic":
-        return synthetic_sets(cfg, base, args.size or cfg["world"]["size"], started)
-    return dataset_sets(cfg, base, kind, args.root, started)
 
 
 # ================================================================= methods and descriptors
@@ -159,13 +63,16 @@ class Memoised:
     def __init__(self, inner) -> None:
         self.inner = inner
         self.name = inner.name
-        self.input_kind = inner.input_kind
+        self.input = inner.input
         self.hits = 0
         self._memo: dict[bytes, np.ndarray] = {}
 
     @property
     def settings(self) -> dict[str, Any]:
         return self.inner.settings
+
+    def with_input(self, spec=None, **changes: Any) -> Memoised:
+        return Memoised(self.inner.with_input(spec, **changes))
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         import hashlib
@@ -203,8 +110,8 @@ def snn_method(steps_per_bin: int | None) -> str:
             return instance[0]
 
         RECONSTRUCTORS.register(ReconstructorSpec(
-            name, f"Ev-ReconNet-S simulated at {what} per bin (memoised)", "event_tensor", load,
-            "evvpr/edges/weights/evreconnet_s"))
+            name, f"Ev-ReconNet-S simulated at {what} per bin (memoised)", RECONSTRUCTORS.get("evreconnet-s").input,
+            load, "evvpr/edges/weights/evreconnet_s"))
     return name
 
 
@@ -246,24 +153,6 @@ def off_dataset_descriptor(cfg: dict, base: Path, out: Path, started: float):
 
 
 # ================================================================= scoring
-def recall_at_1_within(report, database, queries, radius_m: float) -> dict[str, dict[str, float]]:
-    """Recall@1 within ``radius_m`` of the best matches that ``report`` found, on the places
-    its evaluation sampled (the same :class:`~evvpr.vpr.datasets.SamplingConfig`)."""
-    from evvpr.metrics.retrieval import ground_truth, recall_at_n
-    from evvpr.vpr.datasets import SamplingConfig, place_samples
-
-    sampling = SamplingConfig(**report.settings["sampling"])
-    db_xy = place_samples(database, sampling).xy
-    out: dict[str, dict[str, float]] = {}
-    for q in queries:
-        if q.name not in report.results:
-            continue
-        gt = ground_truth(place_samples(q, sampling).xy, db_xy, radius_m=radius_m)
-        for m, r in report.results[q.name].items():
-            out.setdefault(q.name, {})[m] = float(recall_at_n(r.best[:, None], gt, ns=(1,)).recall[0])
-    return out
-
-
 def target_check(r70: dict[str, dict[str, float]], labels: dict[str, str]) -> dict[str, Any]:
     """The issue's target on one regime: best event method >= Raw + 20 points in daytime
     and night, and evreconnet-s >= evreconnet-c in every condition."""
@@ -285,28 +174,11 @@ def target_check(r70: dict[str, dict[str, float]], labels: dict[str, str]) -> di
     return out
 
 
-def table(r: dict[str, dict[str, float]], methods: list[str], labels: dict[str, str]) -> str:
-    queries = list(r)
-    lines = ["| method | " + " | ".join(queries) + " |", "|---|" + "---:|" * len(queries)]
-    for m in methods:
-        lines.append(f"| {labels[m]} | " + " | ".join(f"{100 * r[q][m]:.1f}" for q in queries) + " |")
-    return "\n".join(lines)
-
-
 # ================================================================= main
-def source_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options that pick the traverses and the results file (shared with ``sweep_t_dt``)."""
-    parser.add_argument("--size", choices=["reduced", "full", "small", "tiny"], default=None,
-                        help="synthetic world size (default: the config's)")
-    parser.add_argument("--dataset", choices=["synthetic", "brisbane", "ddd17"], default=None)
-    parser.add_argument("--root", default=None, help="local copy of Brisbane-Event-VPR or DDD17")
-    parser.add_argument("--results", type=Path, default=None, help="results file (default: results.json here)")
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=HERE / "config.toml")
-    source_arguments(parser)
+    add_source_arguments(parser)
     parser.add_argument("--regimes", default="off-dataset,on-dataset")
     args = parser.parse_args()
     cfg = tomllib.loads(args.config.read_text())
@@ -318,7 +190,7 @@ def main() -> int:
     from evvpr.vpr.train import TrainConfig
 
     e = cfg["evaluate"]
-    sets, source = evaluation_sets(cfg, base, args, started)
+    sets, source = evaluation_sets(cfg, base, started, dataset=args.dataset, size=args.size, root=args.root)
     steps = cfg.get("evreconnet_s", {}).get("steps_per_bin")
     labels = {snn_method(steps) if m == "evreconnet-s" else m: m for m in e["methods"]}
     if source.get("dataset"):  # real data: no ground-truth edges
@@ -340,16 +212,16 @@ def main() -> int:
     for s in sets:
         for regime in regimes:
             t0 = time.perf_counter()
-            folder = out / (regime if len(sets) == 1 else f"{s['name']}_{regime}")
+            folder = out / (regime if len(sets) == 1 else f"{s.name}_{regime}")
             progress = lambda stage, done, total: log(f"{regime}: {stage} ({done}/{total})", started)  # noqa: E731
-            report = evaluate(s["database"], s["queries"], folder, methods=methods, descriptor=e["descriptor"],
+            report = evaluate(s.database, s.queries, folder, methods=methods, descriptor=e["descriptor"],
                               descriptor_options={"seed": e["seed"]}, radius_m=e["radius_m"],
-                              sampling=s["sampling"], seed=e["seed"], overwrite=True, progress=progress,
+                              sampling=s.sampling, seed=e["seed"], overwrite=True, progress=progress,
                               **extra[regime])
             radii = {f"{e['radius_m']:g}": report.recall_at_1()}
             for radius in e.get("radius_extra_m", []):
-                radii[f"{radius:g}"] = recall_at_1_within(report, s["database"], s["queries"], radius)
-            key = regime if len(sets) == 1 else f"{s['name']}, {regime}"
+                radii[f"{radius:g}"] = recall_at_1_within(report, s.database, s.queries, radius)
+            key = regime if len(sets) == 1 else f"{s.name}, {regime}"
             results[key] = {
                 "recall_at_1": {rad: {q: {labels[m]: v for m, v in per.items()} for q, per in r.items()}
                                 for rad, r in radii.items()},
@@ -371,7 +243,7 @@ def main() -> int:
         "off_dataset_training": off_record,
         "results": results,
         "runtime_s": round(time.perf_counter() - started, 1),
-        "machine": machine(),
+        "provenance": run_provenance(("torch", "jax", "faiss-cpu")),
     }
     path = args.results or HERE / "results.json"
     path.write_text(json.dumps(record, indent=1) + "\n")

@@ -3,7 +3,8 @@
     uv run python experiments/vpr_tiny/run.py [--config experiments/vpr_tiny/config.toml]
 
 Builds the tiny world (seed 0) and, for off-dataset training, a second one (seed 1)
-with :func:`sim.scenes.synth` (folders reused when their manifest exists), then runs
+with :func:`sim.scenes.synth` (folders reused when their manifest records the same
+world, :func:`evvpr.vpr.experiment.world`), then runs
 :func:`evvpr.vpr.evaluate.evaluate` with database ``sunset1`` and every other
 condition as queries, in three regimes of the descriptor:
 
@@ -12,31 +13,22 @@ condition as queries, in three regimes of the descriptor:
 - ``off-dataset``: trained once on APS images of the other world, used for every method.
 
 Each regime and radius writes its tables and figures into ``OUT/<regime>_<radius>m/``;
-``results.json`` next to this script collects Recall@1 and the runtime.
+``results.json`` next to this script collects Recall@1, the runtime and the provenance.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from evvpr.vpr.experiment import run_provenance, world, world_spec
+
 HERE = Path(__file__).resolve().parent
-
-
-def world(folder: Path, size: str, seed: int):
-    from sim.scenes import Manifest, synth
-
-    if (folder / "manifest.json").is_file():
-        return Manifest.load(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    return synth(folder, size=size, seed=seed, workers=min(2, os.cpu_count() or 1))
 
 
 def main() -> int:
@@ -54,13 +46,14 @@ def main() -> int:
     from evvpr.vpr.train import TrainConfig, train_descriptor, training_set_from_places
 
     w, e = cfg["world"], cfg["evaluate"]
-    world(out / "world", w["size"], w["seed"])
+    spec = world_spec(w["size"], {})
+    world(out / "world", spec, w["seed"], started)
     traverses = synthetic_traverses(out / "world")
     sampling = SamplingConfig(at=e["sampling"])
     db, queries = traverses[e["database"]], [traverses[q] for q in e["queries"]]
 
     # off-dataset descriptor: trained on the other world's APS images
-    world(out / "world_off", w["size"], w["offdataset_seed"])
+    world(out / "world_off", spec, w["offdataset_seed"], started)
     other = synthetic_traverses(out / "world_off")
     places = [place_samples(t, sampling) for t in other.values()]
     data = training_set_from_places(places, [method_images("raw", p) for p in places])
@@ -97,8 +90,7 @@ def main() -> int:
         "config": cfg,
         "results": results,
         "runtime_s": round(time.perf_counter() - started, 1),
-        "machine": {"python": platform.python_version(), "platform": platform.platform(),
-                    "cpus": os.cpu_count()},
+        "provenance": run_provenance(("torch", "faiss-cpu")),
     }
     (HERE / "results.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"\nwrote {HERE / 'results.json'} ({record['runtime_s']} s)")
