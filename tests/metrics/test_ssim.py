@@ -128,8 +128,11 @@ def test_identity_and_symmetry():
     x, y = _noisy_pair((200, 240), 7)
     assert ms_ssim(x, x, data_range=1.0) == 1.0
     assert ssim(x, x, data_range=1.0) == 1.0
-    assert ms_ssim(x, y, data_range=1.0) == ms_ssim(y, x, data_range=1.0)
-    assert ssim(x, y, data_range=1.0) == ssim(y, x, data_range=1.0)
+    # Symmetric up to floating-point summation order: the moment planes (x, y, x^2, y^2, xy) are
+    # filtered in one batched matrix product, whose kernel may sum a plane in another order when x
+    # and y trade places, moving the last bit (0.8544614144797532 against 0.854461414479753).
+    assert ms_ssim(x, y, data_range=1.0) == pytest.approx(ms_ssim(y, x, data_range=1.0), rel=1e-12)
+    assert ssim(x, y, data_range=1.0) == pytest.approx(ssim(y, x, data_range=1.0), rel=1e-12)
 
 
 def test_numpy_and_torch_share_one_definition():
