@@ -10,10 +10,11 @@ import torch
 
 from evvpr import energy
 from evvpr.cli import main
-from evvpr.edges.data import EmptyRecordingError, represent_window
+from evvpr.edges.data import EmptyRecordingError
 from evvpr.edges.registry import load_reconstructor
 from evvpr.errors import RegistryError
 from evvpr.events import SensorSize, concatenate
+from evvpr.inputs import SHIPPED_INPUT
 from evvpr.io import h5
 from evvpr.io.source import Recording
 from evvpr.pipeline import energy_report
@@ -35,18 +36,19 @@ def recording(tmp_path_factory):
 def test_report_costs_both_networks_on_busy_windows(recording):
     report = energy_report(recording, frames=3, steps_per_bin=1)
     assert report.image_size == (48, 64) and len(report.times_us) == 3
-    with h5.H5Reader(recording) as reader:  # every chosen window holds events
-        assert all(len(reader.window(int(t) - 100_000, int(t) + 100_000)) for t in report.times_us)
+    dt = SHIPPED_INPUT.dt_us  # both networks read t +- 30 ms
+    with h5.H5Reader(recording) as reader:  # every chosen window of the networks' input holds events
+        assert all(len(reader.window(int(t) - dt, int(t) + dt)) for t in report.times_us)
     rows = report.rows()
     assert [(r["model"], r["device"], r["mode"]) for r in rows] == [
         (m, d, mode) for m, devices in (("evreconnet-c", ("cpu", "gpu")), ("evreconnet-s", ("loihi", "spinnaker2")))
         for d in devices for mode in ("keras-spiking", "measured")]
     # The CNN rows equal the estimator on an independently built input of the first window.
     cnn = load_reconstructor("evreconnet-c")
+    assert cnn.input == SHIPPED_INPUT == load_reconstructor("evreconnet-s").input
     with h5.H5Reader(recording) as reader:
         t = int(report.times_us[0])
-        x = represent_window(reader.window(t - cnn.dt_us, t + cnn.dt_us), t, input_kind=cnn.input_kind,
-                             dt_us=cnn.dt_us, bins=cnn.bins)
+        x = SHIPPED_INPUT.represent(reader.window(t - dt, t + dt), t)
     ref = energy.estimate(energy.count_torch(cnn.model, torch.from_numpy(x[None])), "gpu", timesteps=1)
     assert report.estimates["evreconnet-c"][2].total_j == pytest.approx(ref.total_j, rel=1e-12)
     # The SNN runs 10 bins x 1 step, fires, and its cost grows with the device's energy per synop.
