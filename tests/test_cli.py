@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-
 import subprocess
 import sys
 
@@ -37,14 +36,29 @@ def test_demo_runs_every_method_costs_energy_and_writes_rerun(tmp_path, capsys):
     assert main(["demo", str(out_dir), "--conditions", "sunset1,night", "--steps-per-bin", "1"]) == 0
     out = capsys.readouterr().out
     assert "2 traverses" in out
-    mean = next(line for line in out.splitlines() if line.strip().startswith("mean"))
-    scores = [float(v) for v in mean.split()[1:]]
-    assert len(scores) == 3 and all(0.0 < s <= 1.0 for s in scores)  # canny-aps, evreconnet-c, evreconnet-s
-    night = next(line for line in out.splitlines() if line.strip().startswith("night") and "." in line
-                 and len(line.split()) == 5)
-    assert all(0.0 <= float(v) <= 100.0 for v in night.split()[1:])  # Recall@1 of the four methods
+    lines = [line.split() for line in out.splitlines()]
+    header = next(words for words in lines if words[:1] == ["traverse"])
+    assert header == ["traverse", "canny-aps", "evreconnet-c", "evreconnet-s"]
+    ssim = {words[0]: dict(zip(header[1:], map(float, words[1:]))) for words in lines
+            if words[:1] in (["sunset1"], ["night"], ["mean"]) and len(words) == 4}
+    assert set(ssim) == {"sunset1", "night", "mean"}
+    # README's demo: at night the networks' edges beat Canny on the APS frame (there 0.741 and 0.743 against
+    # 0.685; on these two traverses 0.727 and 0.730 against 0.672), and the spiking conversion keeps the
+    # CNN's edges (within 0.003). Garbage edges (all zero, all one, random, shifted) score 0.18-0.40 here.
+    for net in ("evreconnet-c", "evreconnet-s"):
+        assert ssim["night"][net] >= ssim["night"]["canny-aps"] + 0.03
+    assert all(abs(row["evreconnet-s"] - row["evreconnet-c"]) <= 0.02 for row in ssim.values())
     summary = json.loads((out_dir / "evaluation" / "summary.json").read_text())
-    assert set(summary["recall_at_1"]["night"]) == {"raw", "canny-aps", "evreconnet-c", "evreconnet-s"}
+    recall = summary["recall_at_1"]["night"]
+    assert set(recall) == {"raw", "canny-aps", "evreconnet-c", "evreconnet-s"}
+    night = next(words for words in lines if words[:1] == ["night"] and len(words) == 5)
+    assert [float(v) for v in night[1:]] == [round(100 * recall[m], 1) for m in ("raw", "canny-aps", "evreconnet-c",
+                                                                                 "evreconnet-s")]
+    # README's demo: at night every edge method finds more places than the raw APS frames (there 33.3-44.4 %
+    # against 22.2 %; here 44.4-55.6 %), by a place at least. Edges without content give every place the
+    # same descriptor, and matches at random find about 31 % of nine places 40 m apart within 70 m.
+    one_place = 1 / summary["places"]["night"]["n_places"]
+    assert min(recall[m] for m in ("canny-aps", "evreconnet-c", "evreconnet-s")) >= recall["raw"] + one_place - 1e-9
     for device in ("cpu", "gpu", "loihi", "spinnaker2"):
         assert any(device in line.split() and re.search(r"\d\.\d{3}e[+-]\d\d", line) for line in out.splitlines())
     entities = {chunk.entity_path for chunk in RrdReader(out_dir / "demo.rrd").stream()}
@@ -120,7 +134,8 @@ def test_represent_and_denoise_commands(tmp_path, capsys):
     with H5Writer(src, events.size) as w:
         w.append(events)
     out = tmp_path / "tensors.npz"
-    assert main(["represent", str(src), str(out), "--kind", "tensor", "--every", "250ms", "--dt", "0.1"]) == 0
+    assert main(["represent", str(src), str(out), "--kind", "tensor", "--every", "250ms", "--dt", "0.1",
+                 "--bins", "10"]) == 0
     assert "tensor of shape (10, 260, 346)" in capsys.readouterr().out
     saved = np.load(out)
     assert len(saved["t_us"]) >= 3
@@ -149,7 +164,7 @@ def test_edges_on_real_recording_and_simulated_video(real_file, tmp_path, capsys
     edges = read_edges(out)
     times, images = edges["t_us"], edges["data"]
     # Whole windows of the model's +-dt every 0.1 s inside a 0.59 s recording: t_first + dt ... t_last - dt.
-    dt = load_reconstructor("evreconnet-c").settings["dt_us"]
+    dt = load_reconstructor("evreconnet-c").input.dt_us
     expected = np.arange(info.t_first_us + dt, info.t_last_us + 1 - dt + 1, 100_000)
     assert len(expected) >= 4
     assert np.array_equal(times, expected)
