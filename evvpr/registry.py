@@ -8,13 +8,31 @@ entry-point group (each entry point is a callable that receives the registry).
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import importlib
+from collections.abc import Callable, Iterator
 from importlib.metadata import entry_points
-from typing import Generic, Protocol, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 from evvpr.errors import RegistryError
 
-__all__ = ["Registry"]
+__all__ = ["Registry", "resolve"]
+
+
+def resolve(ref: Callable[..., Any] | str) -> Callable[..., Any]:
+    """``ref`` itself if callable, else the ``"module:function"`` it names, imported now.
+
+    Registry entries name their loaders this way so that listing them imports nothing
+    heavy. Raises :class:`RegistryError` for a malformed or missing reference.
+    """
+    if callable(ref):
+        return ref
+    module, sep, attr = str(ref).partition(":")
+    if not sep or not module or not attr:
+        raise RegistryError(f"expected a callable or 'module:function', found {ref!r}")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except AttributeError:
+        raise RegistryError(f"module {module!r} has no {attr!r} (from {ref!r})") from None
 
 
 class _Named(Protocol):

@@ -1,10 +1,10 @@
-"""Retraining a converted spiking network on event tensors, and its checkpoints.
+"""Retraining a converted spiking network on event tensors.
 
 The paper's recipe (NengoDL): start from the CNN's weights, minimise the mean
 squared error between the network's edge map and the target over event tensors,
 Adam with learning rate 1e-3, 30 epochs. Here the loss is the MSE between
 ``sigmoid(logit)`` of the readout and the binary edge map, the forward pass is the
-whole time loop of :func:`evvpr.snn.network.simulate` (every bin presented, synapses
+whole time loop of :func:`evvpr.snn.simulation.simulate` (every bin presented, synapses
 included), and two formulations are supported (:attr:`FitConfig.mode`):
 
 ``"rate"``
@@ -16,7 +16,7 @@ included), and two formulations are supported (:attr:`FitConfig.mode`):
 
 Only the weights and biases train; the firing-rate scales stay as converted. Steps
 see random crops (``crop``) of full frames to fit a CPU; each crop is standardised
-with the statistics of its whole frame (:func:`~evvpr.snn.network.input_stats`), so
+with the statistics of its whole frame (:func:`~evvpr.snn.presentation.input_stats`), so
 training and full-frame inference see the same input values. Validation runs the
 spiking network on whole frames and scores MS-SSIM (SSIM below 161 pixels).
 
@@ -24,258 +24,26 @@ Reproducibility: crops and batch order come from ``numpy.random.default_rng(seed
 initial voltages from ``jax.random.key(seed)`` folded with the step number; the
 same seed gives the same weights on one machine.
 
-Checkpoints (:func:`save_network`, :func:`load_network`) are ``NAME.safetensors``
-(``params.<op>.<weight|bias>``, ``scales.<name>``, and, for resuming, ``optim.<i>``
-leaves of the optimiser state) with ``NAME.json`` beside it (``format``
-``"evvpr-snn-checkpoint"``, the program, the :class:`~evvpr.snn.network.SNNConfig`,
-``sha256`` of the weights, ``git`` and whatever the writer adds), written
-atomically. Loading checks the checksum, that every tensor matches the program, and
-that weights are finite.
+Checkpoints of the networks are written by :func:`evvpr.snn.checkpoint.save_network`.
 """
 
 from __future__ import annotations
 
 import functools
-import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from evvpr.edges.checkpoint import file_sha256
-from evvpr.io.atomic import atomic_output
+__all__ = ["FitConfig", "FitResult", "LOSSES", "evaluate", "fit", "loss_fn"]
 
-__all__ = [
-    "SNN_FORMAT",
-    "SNN_FORMAT_VERSION",
-    "FitConfig",
-    "FitResult",
-    "LOSSES",
-    "evaluate",
-    "fit",
-    "load_network",
-    "loss_fn",
-    "program_from_dicts",
-    "read_network_config",
-    "save_network",
-]
-
-SNN_FORMAT = "evvpr-snn-checkpoint"
-SNN_FORMAT_VERSION = 1
 LOSSES = {"mse": "mean squared error of sigmoid(logit) against the edge map",
           "bce": "binary cross-entropy of the logit against the edge map"}
 """The base losses of :class:`FitConfig` and what they are."""
-
-
-# =================================================================== checkpoints
-
-
-def program_from_dicts(items: list[dict[str, Any]]) -> tuple:
-    """Ops from :meth:`Network.describe` dicts (raises ValueError on an unknown kind or field)."""
-    from evvpr.snn import network as nw
-
-    kinds = {cls.__name__: cls for cls in (nw.Conv, nw.ConvTranspose, nw.Neurons, nw.Pool, nw.Concat, nw.PadTo,
-                                           nw.CropTo)}
-    ops = []
-    for item in items:
-        item = dict(item)
-        kind = item.pop("kind", None)
-        if kind not in kinds:
-            raise ValueError(f"unknown op kind {kind!r}; known: {sorted(kinds)}")
-        cls = kinds[kind]
-        names = {f.name for f in fields(cls)}
-        if set(item) - names:
-            raise ValueError(f"op {kind} has no fields {sorted(set(item) - names)}")
-        ops.append(cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in item.items()}))
-    return tuple(ops)
-
-
-def save_network(path: str | os.PathLike[str], net, *, config: dict[str, Any] | None = None,
-                 training_state: dict[str, np.ndarray] | None = None) -> Path:
-    """Write ``net`` as a checkpoint ``NAME.safetensors`` + ``NAME.json`` (see the module notes).
-
-    Parameters
-    ----------
-    path
-        ``NAME`` or ``NAME.safetensors``; its folder must exist. Existing files are replaced.
-    net : evvpr.snn.network.Network
-    config
-        Further JSON-serialisable keys (``source``, ``training``, ``data`` ...).
-    training_state
-        Extra arrays under keys starting with ``optim.`` (for resuming).
-
-    Returns
-    -------
-    pathlib.Path
-        The safetensors file.
-    """
-    from safetensors.numpy import save_file
-
-    from evvpr.edges.checkpoint import checkpoint_paths, git_state
-    from evvpr.snn.network import check_finite
-
-    check_finite(net)
-    st_path, json_path = checkpoint_paths(path)
-    if not st_path.parent.is_dir():
-        raise FileNotFoundError(f"{st_path.parent}: checkpoint folder does not exist")
-    tensors = {}
-    for name, leaves in net.params.items():
-        for key, value in leaves.items():
-            tensors[f"params.{name}.{key}"] = np.ascontiguousarray(np.asarray(value, np.float32))
-    for name, value in net.scales.items():
-        tensors[f"scales.{name}"] = np.asarray(value, np.float32).reshape(())
-    for key, value in (training_state or {}).items():
-        if not key.startswith("optim."):
-            raise ValueError(f"training-state keys must start with 'optim.', found {key!r}")
-        tensors[key] = np.ascontiguousarray(np.asarray(value))
-    meta = {"format": SNN_FORMAT, "format_version": str(SNN_FORMAT_VERSION)}
-    with atomic_output(st_path, overwrite=True) as tmp:
-        save_file(tensors, os.fspath(tmp), metadata=meta)
-    document = dict(config or {})
-    document.update({
-        "format": SNN_FORMAT,
-        "format_version": SNN_FORMAT_VERSION,
-        "program": net.describe(),
-        "output": net.output,
-        "snn": net.config.to_dict(),
-        "has_training_state": bool(training_state),
-        "sha256": file_sha256(st_path),
-    })
-    document.setdefault("git", git_state())
-    text = json.dumps(document, indent=2, default=_json_default) + "\n"
-    with atomic_output(json_path, overwrite=True) as tmp:
-        tmp.write_text(text)
-    return st_path
-
-
-def _json_default(value):
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.floating,)):
-        return float(value)
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-
-def read_network_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The JSON sidecar of an SNN checkpoint, checked for its format."""
-    from evvpr.edges.checkpoint import CheckpointError, checkpoint_paths
-
-    _, json_path = checkpoint_paths(path)
-    if not json_path.is_file():
-        raise CheckpointError(f"the checkpoint's JSON config {json_path.name} is missing", path=json_path)
-    try:
-        document = json.loads(json_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"not valid JSON ({exc})", path=json_path) from None
-    found = document.get("format") if isinstance(document, dict) else type(document).__name__
-    if found != SNN_FORMAT:
-        hint = " (a CNN checkpoint: convert it with converters.convert_checkpoint)" if found == "evvpr-edge-checkpoint" else ""
-        raise CheckpointError(f"expected format {SNN_FORMAT!r}, found {found!r}{hint}", path=json_path)
-    if document.get("format_version") != SNN_FORMAT_VERSION:
-        raise CheckpointError(f"expected format_version {SNN_FORMAT_VERSION}, found {document.get('format_version')!r}",
-                              path=json_path)
-    return document
-
-
-def load_network(path: str | os.PathLike[str], *, expect=None, training_state: bool = False):
-    """Load a network written by :func:`save_network`.
-
-    Parameters
-    ----------
-    path
-        ``NAME``, ``NAME.safetensors`` or ``NAME.json``.
-    expect : Network, optional
-        The stored program and tensor shapes must equal this network's.
-    training_state
-        Also return the ``optim.*`` arrays: ``(network, document, state)``.
-
-    Returns
-    -------
-    (Network, dict) or (Network, dict, dict)
-        The network and the JSON document.
-
-    Raises
-    ------
-    CheckpointError
-        If a file is missing, corrupted (checksum), not an SNN checkpoint, of another
-        architecture than ``expect``, its tensors do not match its program, or a
-        weight is not finite.
-    """
-    import jax.numpy as jnp
-    from safetensors import SafetensorError
-    from safetensors.numpy import load_file
-
-    from evvpr.edges.checkpoint import CheckpointError, checkpoint_paths
-    from evvpr.snn.network import LINEAR, Network, Neurons, SNNConfig, TensorShapeError, check_finite
-
-    st_path, json_path = checkpoint_paths(path)
-    if not st_path.is_file():
-        raise CheckpointError("checkpoint weights not found", path=st_path)
-    document = read_network_config(json_path)
-    try:
-        program = program_from_dicts(document["program"])
-        config = SNNConfig.from_dict(document["snn"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"invalid program or settings in the config ({exc})", path=json_path) from None
-    digest = file_sha256(st_path)
-    if document.get("sha256") != digest:
-        raise CheckpointError(f"weights are corrupted or belong to another config: sha256 {digest[:12]}..., "
-                              f"the config expects {str(document.get('sha256'))[:12]}...", path=st_path)
-    try:
-        tensors = load_file(os.fspath(st_path))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"not a readable safetensors file ({exc})", path=st_path) from None
-    linear = [op.name for op in program if isinstance(op, LINEAR)]
-    neurons = [op.name for op in program if isinstance(op, Neurons)]
-    want = {f"params.{n}.{k}" for n in linear for k in ("weight", "bias")} | {f"scales.{n}" for n in ["input", *neurons]}
-    have = {k for k in tensors if not k.startswith("optim.")}
-    if want != have:
-        raise CheckpointError(f"tensors do not match the program: missing {sorted(want - have)[:4]}, "
-                              f"unexpected {sorted(have - want)[:4]}", path=st_path)
-    params = {n: {k: jnp.asarray(tensors[f"params.{n}.{k}"]) for k in ("weight", "bias")} for n in linear}
-    scales = {n: jnp.asarray(tensors[f"scales.{n}"]) for n in ["input", *neurons]}
-    for op in program:
-        if isinstance(op, LINEAR):
-            w, b = params[op.name]["weight"], params[op.name]["bias"]
-            if w.ndim != 4 or b.shape != (w.shape[3],):
-                raise CheckpointError(f"layer {op.name!r}: weight {w.shape} and bias {b.shape} do not fit an HWIO "
-                                      "kernel", path=st_path)
-    net = Network(params, scales, program, config, document.get("output", ""))
-    try:
-        check_finite(net)
-    except TensorShapeError as exc:
-        raise CheckpointError(exc.message, path=st_path) from None
-    if expect is not None:
-        if expect.program != program:
-            raise CheckpointError(
-                f"holds another architecture: {len(program)} ops ({_summary(program)}), expected {len(expect.program)} "
-                f"ops ({_summary(expect.program)})", path=json_path)
-        for n, leaves in expect.params.items():
-            for k, v in leaves.items():
-                if tuple(v.shape) != tuple(params[n][k].shape):
-                    raise CheckpointError(f"tensor {n}.{k} is {tuple(params[n][k].shape)}, the expected architecture "
-                                          f"needs {tuple(v.shape)}", path=st_path)
-    if training_state:
-        state = {k: v for k, v in tensors.items() if k.startswith("optim.")}
-        if not state:
-            raise CheckpointError("holds weights only, no training state to resume from", path=st_path)
-        return net, document, state
-    return net, document
-
-
-def _summary(program) -> str:
-    from evvpr.snn.network import LINEAR
-
-    return ", ".join(op.name for op in program if isinstance(op, LINEAR))[:120]
-
-
-# ======================================================================= training
 
 
 @dataclass(frozen=True)
@@ -428,7 +196,7 @@ def loss_fn(params, net, x, y, key, *, mode: str = "rate", steps_per_bin: int | 
     import jax
     import jax.numpy as jnp
 
-    from evvpr.snn.network import simulate
+    from evvpr.snn.simulation import simulate
 
     res = simulate(_with_params(net, params), x, key=key, mode=mode, steps_per_bin=steps_per_bin, remat=remat,
                    prepared=True, unroll=unroll)
@@ -486,7 +254,7 @@ def evaluate(net, inputs: np.ndarray, targets: np.ndarray, *, key=None, mode: st
     import torch
 
     from evvpr.metrics.ssim import ms_ssim, ms_ssim_min_size, ssim
-    from evvpr.snn.network import predict
+    from evvpr.snn.simulation import predict
 
     key = jax.random.key(0) if key is None else key
     probs = np.concatenate([predict(net, inputs[i:i + batch], key=jax.random.fold_in(key, i), mode=mode)
@@ -519,7 +287,7 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
     inputs : (N, T C, H, W) float32
         Event tensors (T must be ``net.config.bins``, C ``net.in_channels``; under
         ``presentation = "static"`` the CNN's inputs, ``(N, C, H, W)``; see
-        :func:`~evvpr.snn.network.prepare_input` and ``net.tensor_channels``).
+        :func:`~evvpr.snn.presentation.prepare_input` and ``net.tensor_channels``).
     targets : (N, H, W)
         Edge maps, nonzero on an edge.
     config
@@ -547,7 +315,9 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
     import optax
     from tqdm.auto import tqdm
 
-    from evvpr.snn.network import TensorShapeError, check_finite, input_stats, prepare_input
+    from evvpr.snn.checkpoint import save_network
+    from evvpr.snn.network import TensorShapeError, check_finite
+    from evvpr.snn.presentation import input_stats, prepare_input
 
     started = time.perf_counter()
     check_finite(net)

@@ -26,14 +26,14 @@ The descriptor of an image:
    onto the principal components of the descriptors of example images, divide each
    by the square root of its eigenvalue, then L2-normalise.
 
-Checkpoints (:meth:`NetVladDescriptor.save`) are two files: ``NAME.safetensors``
-(every tensor, under ``model.``) and ``NAME.json`` (format, configuration, whether
-fitted, training record, sha256 of the tensors file).
+Checkpoints (:meth:`NetVladDescriptor.save`, format ``evvpr-vpr-checkpoint`` of
+:mod:`evvpr.checkpoint`) are two files: ``NAME.safetensors`` (every tensor, under
+``model.``) and ``NAME.json`` (format, configuration, whether fitted, training
+record, sha256 of the tensors file, git state).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
@@ -45,10 +45,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from evvpr.edges.checkpoint import file_sha256, checkpoint_paths
+from evvpr.checkpoint import CheckpointError, checkpoint_paths, load_tensors, save_tensors
 from evvpr.errors import EvvprError
 from evvpr.events import SensorSize
-from evvpr.io.atomic import atomic_output
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -69,6 +68,7 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = "evvpr-vpr-checkpoint"
+CHECKPOINT_VERSION = 1
 _IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 _IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
@@ -545,26 +545,17 @@ class NetVladDescriptor:
     # ---------------------------------------------------------- checkpoints
     def save(self, path: str | os.PathLike[str], *, overwrite: bool = False, extra: dict[str, Any] | None = None
              ) -> tuple[Path, Path]:
-        """Write ``NAME.safetensors`` and ``NAME.json`` (atomically); returns both paths."""
-        from safetensors.torch import save_file
+        """Write ``NAME.safetensors`` and ``NAME.json`` (atomically); returns both paths.
 
-        st_path, json_path = checkpoint_paths(path)
+        Raises :class:`~evvpr.errors.DestinationExistsError` if either exists and
+        ``overwrite`` is false.
+        """
         tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
-        with atomic_output(st_path, overwrite=overwrite) as tmp:
-            save_file(tensors, os.fspath(tmp), metadata={"format": CHECKPOINT_FORMAT})
-            digest = file_sha256(tmp)
-        meta = {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": 1,
-            "architecture": self.config.to_dict(),
-            "fitted": self.fitted,
-            "training": self._state.training,
-            "sha256": digest,
-            **(extra or {}),
-        }
-        with atomic_output(json_path, overwrite=overwrite) as tmp:
-            tmp.write_text(json.dumps(meta, indent=1, default=str))
-        return st_path, json_path
+        document = {"architecture": self.config.to_dict(), "fitted": self.fitted, "training": self._state.training,
+                    **(extra or {})}
+        st_path = save_tensors(path, tensors, format=CHECKPOINT_FORMAT, format_version=CHECKPOINT_VERSION,
+                               document=document, overwrite=overwrite)
+        return st_path, checkpoint_paths(path)[1]
 
 
 def _seeded_model(config: NetVladConfig, seed: int) -> NetVladNet:
@@ -633,35 +624,30 @@ def build_netvlad_small(weights: str | os.PathLike[str] | None = None, *, name: 
 def load_netvlad(path: str | os.PathLike[str], *, batch_size: int | None = None, device: str = "cpu"
                  ) -> NetVladDescriptor:
     """A descriptor saved by :meth:`NetVladDescriptor.save` (``NAME``, ``NAME.json`` or
-    ``NAME.safetensors``); checks the format, the checksum and every tensor shape."""
-    from safetensors.torch import load_file
+    ``NAME.safetensors``); checks the format, the checksum and every tensor shape.
 
+    Raises
+    ------
+    CheckpointError
+        If a file is missing or corrupted, of another format, or its tensors do not
+        match the architecture in its JSON.
+    """
     st_path, json_path = checkpoint_paths(path)
-    for p in (st_path, json_path):
-        if not p.is_file():
-            raise EvvprError("NetVLAD checkpoint file not found", path=p)
+    tensors, meta = load_tensors(path, format=CHECKPOINT_FORMAT, format_version=CHECKPOINT_VERSION, framework="pt")
     try:
-        meta = json.loads(json_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise EvvprError(f"not a JSON file ({exc})", path=json_path) from None
-    if meta.get("format") != CHECKPOINT_FORMAT:
-        raise EvvprError(f"expected format {CHECKPOINT_FORMAT!r}, found {meta.get('format')!r}", path=json_path)
-    if meta.get("sha256") and meta["sha256"] != file_sha256(st_path):
-        raise EvvprError("sha256 differs from the one recorded in the JSON: the file is corrupted or replaced",
-                         path=st_path)
-    arch = dict(meta["architecture"])
-    config = NetVladConfig(**arch)
+        config = NetVladConfig(**dict(meta["architecture"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"invalid architecture in the config ({exc})", path=json_path) from None
     model = _seeded_model(config, 0)
-    tensors = load_file(os.fspath(st_path))
     state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
     own = model.state_dict()
     if set(state) != set(own):
         diff = sorted(set(state) ^ set(own))[:3]
-        raise EvvprError(f"tensor names differ from the architecture in the JSON (e.g. {diff})", path=st_path)
+        raise CheckpointError(f"tensor names differ from the architecture in the JSON (e.g. {diff})", path=st_path)
     for k, v in own.items():
         if tuple(state[k].shape) != tuple(v.shape):
-            raise EvvprError(f"{k} has shape {tuple(state[k].shape)}, the architecture needs {tuple(v.shape)}",
-                             path=st_path)
+            raise CheckpointError(f"{k} has shape {tuple(state[k].shape)}, the architecture needs {tuple(v.shape)}",
+                                  path=st_path)
     model.load_state_dict(state)
     size = batch_size or (4 if config.backbone == "vgg16" else 16)
     return NetVladDescriptor(model, name=os.fspath(path), batch_size=size, device=device,

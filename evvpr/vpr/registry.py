@@ -18,17 +18,16 @@ through the entry-point group ``evvpr.descriptors``.
 
 from __future__ import annotations
 
-import importlib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from evvpr.checkpoint import checkpoint_paths
 from evvpr.events import SensorSize
-from evvpr.registry import Registry
+from evvpr.registry import Registry, resolve
 
 __all__ = ["METRICS", "STAGES", "Descriptor", "DescriptorSpec", "DESCRIPTORS", "load_descriptor"]
 
@@ -133,11 +132,7 @@ class DescriptorSpec:
 
     def build(self, weights: str | os.PathLike[str] | None = None, **options: Any) -> Descriptor:
         """Call the build function (importing it first if it is a string)."""
-        build = self.build_fn
-        if isinstance(build, str):
-            module, _, attr = build.partition(":")
-            build = getattr(importlib.import_module(module), attr)
-        return build(weights=weights, name=self.name, **options)
+        return resolve(self.build_fn)(weights=weights, name=self.name, **options)
 
 
 DESCRIPTORS: Registry[DescriptorSpec] = Registry("descriptor", entry_point_group="evvpr.descriptors")
@@ -164,12 +159,11 @@ def load_descriptor(descriptor: str | os.PathLike[str], *, weights: str | os.Pat
     """
     if isinstance(descriptor, str) and descriptor in DESCRIPTORS:
         return DESCRIPTORS.get(descriptor).build(weights, **options)
-    path = Path(descriptor)
-    stem = path.with_suffix("") if path.suffix in (".safetensors", ".json") else path
-    if stem.with_suffix(".json").is_file():
+    st_path, json_path = checkpoint_paths(descriptor)
+    if json_path.is_file():
         from evvpr.vpr.netvlad import load_netvlad
 
-        return load_netvlad(stem, **options)
+        return load_netvlad(st_path.with_suffix(""), **options)
     return DESCRIPTORS.get(os.fspath(descriptor)).build(weights, **options)  # raises, listing the names
 
 
