@@ -23,7 +23,7 @@ import numpy as np
 
 from evvpr.events import Events, SensorSize
 
-__all__ = ["EVENT_INPUT_KINDS", "INPUT_KINDS", "REPRESENTATION_OF", "InputSpec"]
+__all__ = ["EVENT_INPUT_KINDS", "INPUT_KINDS", "REPRESENTATION_OF", "SHIPPED_INPUT", "InputSpec", "window_change"]
 
 #: Event inputs of a network, float32 (C, H, W): Ev-ReconNet's event image (C = 1),
 #: the polarity image (C = 2, OFF then ON), the event tensor (C = bins) and the
@@ -53,7 +53,8 @@ class InputSpec:
         Window half-width, microseconds (> 0); None for ``"aps"``, which reads the
         frame nearest the sample time.
     bins
-        Input time bins of the window (>= 1); 1 for the images, None for ``"aps"``.
+        Input time bins of the window (>= 1) of the tensors; 1 (or None, read as 1)
+        for the images, None for ``"aps"``.
     """
 
     kind: str
@@ -67,6 +68,8 @@ class InputSpec:
             if self.dt_us is not None or self.bins is not None:
                 raise ValueError(f"an 'aps' input has no window; found dt_us={self.dt_us!r}, bins={self.bins!r}")
             return
+        if self.bins is None and self.kind not in _BINNED:
+            object.__setattr__(self, "bins", 1)
         for name in ("dt_us", "bins"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -108,6 +111,13 @@ class InputSpec:
         array = represent(events, t_us, self.represent_config())
         return array.reshape(self.channels, *array.shape[-2:])
 
+    @classmethod
+    def of(cls, kind: str, dt_us: int | None, bins: int | None) -> InputSpec:
+        """The spec of the flat ``input_kind``, ``dt_us``, ``bins`` settings of training
+        configs, where ``bins`` is read only for the tensors (the images take 1 whatever
+        it says)."""
+        return cls(kind, dt_us, bins if kind in _BINNED or kind == "aps" else 1)
+
     def replace(self, **changes: Any) -> InputSpec:
         """A copy with ``changes`` (e.g. ``dt_us=15_000``), validated again."""
         return replace(self, **changes)
@@ -133,3 +143,29 @@ class InputSpec:
         if not self.is_events:
             return "aps frames"
         return f"{self.kind} of t ± {self.dt_us / 1000:g} ms in {self.bins} bin(s)"
+
+
+#: The input of the shipped ``evreconnet-c`` and ``evreconnet-s`` checkpoints: the
+#: polarity tensor of ``t ± 30 ms`` (the span of events the synthetic worlds simulate
+#: around each frame) in 6 bins, 12 channels. The default of training pairs and of
+#: ``evvpr represent``.
+SHIPPED_INPUT = InputSpec("polarity_tensor", 30_000, 6)
+
+
+def window_change(current: InputSpec, spec: InputSpec | None = None, *, name: str, **changes: Any) -> InputSpec:
+    """The new input of a network whose weights take ``current``: ``spec``, or
+    ``current`` with ``changes`` (e.g. ``dt_us=15_000``).
+
+    Only the window half-width ``dt_us`` may differ: another kind or number of bins
+    means other channels (or other meanings of them) than the weights were trained
+    on, and raises ValueError naming the network ``name``.
+    """
+    if spec is not None and changes:
+        raise TypeError("give an InputSpec or changes to the current one, not both")
+    new = current.replace(**changes) if spec is None else spec
+    if not isinstance(new, InputSpec):
+        raise TypeError(f"expected an InputSpec, found {type(new).__name__}")
+    if (new.kind, new.bins) != (current.kind, current.bins):
+        raise ValueError(f"{name}'s weights take the {current} ({current.channels} channel(s)); it cannot read "
+                         f"the {new}: only the window half-width dt_us may change")
+    return new

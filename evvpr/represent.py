@@ -51,6 +51,7 @@ import numpy as np
 
 from evvpr.errors import SensorSizeError
 from evvpr.events import Events, SensorSize
+from evvpr.inputs import REPRESENTATION_OF, SHIPPED_INPUT
 from evvpr.jit import njit
 from evvpr.registry import Registry
 
@@ -77,10 +78,11 @@ __all__ = [
     "window_bounds",
 ]
 
-#: Ev-ReconNet's window half-width: 0.1 s.
-DEFAULT_DT_US = 100_000
-#: Ev-ReconNet's number of time bins of the event tensor.
-DEFAULT_BINS = 10
+#: Default window half-width, microseconds: the shipped models' (30 ms,
+#: :data:`evvpr.inputs.SHIPPED_INPUT`; Ev-ReconNet used 0.1 s).
+DEFAULT_DT_US = SHIPPED_INPUT.dt_us
+#: Default number of time bins of the tensors: the shipped models' (6; Ev-ReconNet used 10).
+DEFAULT_BINS = SHIPPED_INPUT.bins
 
 _NEVER = np.iinfo(np.int64).min  # "no event yet" in per-pixel time memories
 
@@ -341,7 +343,7 @@ def event_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> np.
     t_us
         Sample time, microseconds.
     dt_us
-        Half-width of the window, microseconds (default 0.1 s).
+        Half-width of the window, microseconds (default :data:`DEFAULT_DT_US`, 30 ms).
 
     Returns
     -------
@@ -367,7 +369,7 @@ def polarity_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> 
     t_us
         Sample time, microseconds.
     dt_us
-        Half-width of the window, microseconds (default 0.1 s).
+        Half-width of the window, microseconds (default :data:`DEFAULT_DT_US`, 30 ms).
 
     Returns
     -------
@@ -394,9 +396,9 @@ def event_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bins:
     t_us
         Sample time, microseconds.
     dt_us
-        Half-width of the window, microseconds (default 0.1 s).
+        Half-width of the window, microseconds (default :data:`DEFAULT_DT_US`, 30 ms).
     bins
-        Number of time bins ``T`` (default 10).
+        Number of time bins ``T`` (default :data:`DEFAULT_BINS`, 6).
 
     Returns
     -------
@@ -548,14 +550,17 @@ class RepresentConfig:
     dt_us
         Half-width of the window, microseconds (Ev-ReconNet: 100 000, i.e. 0.1 s).
     bins
-        Time bins of ``tensor`` and ``voxel`` (Ev-ReconNet: 10).
+        Time bins of the tensors and ``voxel`` (Ev-ReconNet: 10).
+
+    The defaults are the shipped models' input (:data:`evvpr.inputs.SHIPPED_INPUT`):
+    the polarity tensor of ``t ± 30 ms`` in 6 bins.
     tau_us
         Decay time constant of ``timesurface``, microseconds.
     voxel_normalize
         For ``voxel``: standardise the nonzero entries as E2VID does.
     """
 
-    kind: str = "tensor"
+    kind: str = REPRESENTATION_OF[SHIPPED_INPUT.kind]
     dt_us: int = DEFAULT_DT_US
     bins: int = DEFAULT_BINS
     tau_us: int = 50_000
@@ -745,7 +750,8 @@ del _spec
 
 
 def represent(events: Events, t_us: int, config: RepresentConfig | None = None) -> np.ndarray:
-    """The representation ``config.kind`` (default: the event tensor) of the window centred at ``t_us``."""
+    """The representation ``config.kind`` (default: the shipped models' polarity tensor) of the window
+    centred at ``t_us``."""
     config = RepresentConfig() if config is None else config
     return config.spec.compute(events, _as_int(t_us, "t_us"), config)
 

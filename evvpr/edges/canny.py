@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from evvpr.inputs import InputSpec, window_change
+
 __all__ = ["CannyConfig", "canny_edges", "canny_batch", "CannyAps"]
 
 
@@ -99,18 +101,23 @@ class CannyAps:
     """The frame-camera baseline reconstructor: Canny on the APS (or video) frame.
 
     Calling it on uint8 frames ``(N, H, W)`` gives float32 edge maps ``(N, H, W)`` in
-    {0, 1}.
+    {0, 1}. It reads ``InputSpec("aps")``: the frame nearest each sample time.
     """
 
     name = "canny-aps"
-    input_kind = "aps"
+    input = InputSpec("aps")
 
     def __init__(self, config: CannyConfig = CannyConfig()) -> None:
         self.config = config
 
     @property
     def settings(self) -> dict[str, Any]:
-        return {"canny": self.config.to_dict()}
+        return {"input": self.input.to_dict(), "canny": self.config.to_dict()}
+
+    def with_input(self, spec: InputSpec | None = None, **changes: Any) -> CannyAps:
+        """A copy; frames are its only input, so any other spec raises ValueError."""
+        window_change(self.input, spec, name=self.name, **changes)
+        return CannyAps(self.config)
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         return canny_batch(batch, config=self.config).astype(np.float32)

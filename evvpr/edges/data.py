@@ -1,9 +1,9 @@
 """Edge data: training pairs from recordings, and edge images of whole recordings.
 
 Training pairs (:func:`build_pairs`): for each target time ``t`` of an evvpr HDF5
-recording, the input is Ev-ReconNet's event image (or the polarity image, or the
-event tensor) of the window
-``[t - dt_us, t + dt_us)`` (:mod:`evvpr.represent`), and the target is either
+recording, the input is the :class:`~evvpr.inputs.InputSpec` of the pairs (by
+default the shipped models' polarity tensor, :data:`~evvpr.inputs.SHIPPED_INPUT`)
+of the window ``[t - dt_us, t + dt_us)``, and the target is either
 
 - ``target = "canny"``: Canny edges (:mod:`evvpr.edges.canny`) of the intensity
   frame ``/frames/data`` at ``/frames/t_us = t`` (any recording with APS or video
@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import csv
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -35,10 +33,10 @@ from typing import Any
 
 import numpy as np
 
-from evvpr.edges.checkpoint import file_sha256
+from evvpr.checkpoint import file_sha256
 from evvpr.edges.canny import CannyConfig, canny_edges
-from evvpr.edges.registry import EVENT_INPUT_KINDS
 from evvpr.errors import DestinationExistsError, EventFormatError, EvvprError
+from evvpr.inputs import SHIPPED_INPUT, InputSpec
 
 __all__ = [
     "EmptyRecordingError",
@@ -46,7 +44,6 @@ __all__ = [
     "EdgePairs",
     "build_pairs",
     "edges_file",
-    "represent_window",
     "EdgeOutput",
     "reconstruct_recording",
     "read_edges",
@@ -76,13 +73,10 @@ class PairsConfig:
         maps when the recording itself has no ``edges_group``.
     canny
         Canny settings for ``target = "canny"`` (recorded in the manifest).
-    input_kind
-        ``"event_image"`` (Ev-ReconNet-C), ``"polarity_image"``, ``"event_tensor"``
-        or ``"polarity_tensor"`` (:func:`represent_window`).
-    dt_us
-        Half-width of the event window, microseconds (Ev-ReconNet: 0.1 s).
-    bins
-        Time bins of the event tensor.
+    input
+        The network input of each pair: an event :class:`~evvpr.inputs.InputSpec`
+        (kind, window half-width ``dt_us``, bins) or its dict; by default
+        :data:`~evvpr.inputs.SHIPPED_INPUT`, the shipped models' input.
     stride
         Use every ``stride``-th target time of each file.
     max_per_file
@@ -95,9 +89,7 @@ class PairsConfig:
     edges_group: str = "edges"
     edges_suffix: str = "_edges.h5"
     canny: CannyConfig = CannyConfig()
-    input_kind: str = "event_image"
-    dt_us: int = 100_000
-    bins: int = 10
+    input: InputSpec = SHIPPED_INPUT
     stride: int = 1
     max_per_file: int | None = None
     min_events: int = 1
@@ -105,23 +97,26 @@ class PairsConfig:
     def __post_init__(self) -> None:
         if self.target not in ("canny", "edges"):
             raise ValueError(f"target must be 'canny' or 'edges', found {self.target!r}")
-        if self.input_kind not in EVENT_INPUT_KINDS:
-            raise ValueError(f"input_kind must be one of {EVENT_INPUT_KINDS}, found {self.input_kind!r}")
+        if isinstance(self.input, dict):
+            object.__setattr__(self, "input", InputSpec.from_dict(self.input))
+        if not isinstance(self.input, InputSpec) or not self.input.is_events:
+            raise ValueError(f"input must be an event InputSpec, found {self.input!r}")
         if isinstance(self.canny, dict):
             object.__setattr__(self, "canny", CannyConfig(**self.canny))
-        for name in ("dt_us", "bins", "stride"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be positive, found {getattr(self, name)}")
+        if int(self.stride) < 1:
+            raise ValueError(f"stride must be positive, found {self.stride}")
         if self.max_per_file is not None and self.max_per_file < 1:
             raise ValueError(f"max_per_file must be positive or None, found {self.max_per_file}")
 
     @property
     def channels(self) -> int:
-        return {"event_image": 1, "polarity_image": 2, "polarity_tensor": 2 * self.bins}.get(self.input_kind, self.bins)
+        """Channels C of each input."""
+        return self.input.channels
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["canny"] = self.canny.to_dict()
+        d["input"] = self.input.to_dict()
         return d
 
 
@@ -132,7 +127,7 @@ class EdgePairs:
     Attributes
     ----------
     inputs
-        float32 (N, C, H, W): event images (C = 1) or event tensors (C = bins).
+        float32 (N, C, H, W): the inputs of :attr:`PairsConfig.input`.
     targets
         uint8 (N, H, W) in {0, 1}: edge maps.
     t_us
@@ -164,28 +159,6 @@ class EdgePairs:
             self.inputs[index], self.targets[index], self.t_us[index], self.file_index[index], self.files,
             self.manifest,
         )
-
-
-def represent_window(events, t_us: int, *, input_kind: str, dt_us: int, bins: int) -> np.ndarray:
-    """The network input of the window centred at ``t_us``: float32 (C, H, W).
-
-    ``input_kind`` is one of :data:`~evvpr.edges.registry.EVENT_INPUT_KINDS`: the event
-    image (C = 1), the polarity image (C = 2, OFF then ON), the event tensor
-    (C = ``bins``) or the polarity tensor (C = 2 ``bins``, bin-major) of
-    :mod:`evvpr.represent`.
-    """
-    from evvpr.represent import event_image, event_tensor, polarity_image, polarity_tensor
-
-    if input_kind == "event_image":
-        return event_image(events, int(t_us), dt_us=dt_us)[None]
-    if input_kind == "polarity_image":
-        return polarity_image(events, int(t_us), dt_us=dt_us)
-    if input_kind == "event_tensor":
-        return event_tensor(events, int(t_us), dt_us=dt_us, bins=bins)
-    if input_kind == "polarity_tensor":
-        tensor = polarity_tensor(events, int(t_us), dt_us=dt_us, bins=bins)
-        return tensor.reshape(2 * bins, *tensor.shape[2:])
-    raise ValueError(f"input_kind must be one of {EVENT_INPUT_KINDS}, found {input_kind!r}")
 
 
 def edges_file(path: str | os.PathLike[str], config: PairsConfig = PairsConfig()) -> Path:
@@ -278,18 +251,15 @@ def build_pairs(paths: Sequence[str | os.PathLike[str]], config: PairsConfig = P
                 raise SensorSizeError(
                     f"targets are {data.shape[1]}x{data.shape[2]}, the sensor is {size}", path=target_path
                 )
+            dt = config.input.dt_us
             counts = np.array(
-                [np.subtract(*reader.find_window(t - config.dt_us, t + config.dt_us)[::-1]) for t in t_target.tolist()],
-                dtype=np.int64,
+                [np.subtract(*reader.find_window(t - dt, t + dt)[::-1]) for t in t_target.tolist()], dtype=np.int64
             )
             candidates = np.flatnonzero(counts >= config.min_events)[:: config.stride]
             chosen = candidates[_spread(len(candidates), config.max_per_file)]
             for i in chosen.tolist():
                 t = int(t_target[i])
-                events = reader.window(t - config.dt_us, t + config.dt_us)
-                inputs.append(
-                    represent_window(events, t, input_kind=config.input_kind, dt_us=config.dt_us, bins=config.bins)
-                )
+                inputs.append(config.input.represent(reader.window(t - dt, t + dt), t))
                 raw = data[i]
                 edges = canny_edges(raw, config=config.canny) if config.target == "canny" else np.asarray(raw) > 0
                 targets.append(edges.astype(np.uint8))
@@ -311,7 +281,7 @@ def build_pairs(paths: Sequence[str | os.PathLike[str]], config: PairsConfig = P
             )
     if not times:
         raise EmptyRecordingError(
-            f"no target time has {config.min_events} or more events in its window of +-{config.dt_us} us in "
+            f"no target time has {config.min_events} or more events in its window of +-{config.input.dt_us} us in "
             f"{', '.join(map(str, paths))}"
         )
     manifest = {"pairs": config.to_dict(), "sensor": {"height": size.height, "width": size.width}, "files": records}
@@ -353,35 +323,6 @@ def _interp_gps(gps, times: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def _prepare_destination(dst: Path, overwrite: bool) -> tuple[Path, bool]:
-    """A temporary sibling of ``dst`` to write into, and whether ``dst`` is an HDF5 file."""
-    is_h5 = dst.suffix.lower() in (".h5", ".hdf5")
-    if (dst.exists() or dst.is_symlink()) and not overwrite:
-        raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=dst)
-    if not dst.parent.is_dir():
-        raise FileNotFoundError(f"{dst.parent}: output folder does not exist")
-    if is_h5:
-        fd, name = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".part", dir=dst.parent)
-        os.close(fd)
-        return Path(name), True
-    return Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".part", dir=dst.parent)), False
-
-
-def _commit_destination(tmp: Path, dst: Path, is_h5: bool) -> None:
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, (0o666 if is_h5 else 0o777) & ~umask)
-    if is_h5 or not dst.exists():
-        if dst.is_dir() and is_h5:
-            raise DestinationExistsError("is a folder, not an HDF5 file", path=dst)
-        os.replace(tmp, dst)
-        return
-    old = dst.with_name(f".{dst.name}.old-{os.getpid()}")  # folder: move the old one aside first
-    os.replace(dst, old)
-    os.replace(tmp, dst)
-    shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink(missing_ok=True)
-
-
 def reconstruct_recording(
     src_h5: str | os.PathLike[str],
     dst: str | os.PathLike[str],
@@ -408,8 +349,8 @@ def reconstruct_recording(
         loaded :class:`~evvpr.edges.registry.Reconstructor`.
     times_us
         Sample times, integer microseconds (see :func:`evvpr.sampling.resolve_sample_times`).
-        Event models use the window ``[t - dt_us, t + dt_us)`` of the model's
-        ``dt_us``; ``canny-aps`` uses the frame nearest to ``t``.
+        Event models read their :attr:`~evvpr.edges.registry.Reconstructor.input` of
+        the window ``[t - dt_us, t + dt_us)``; ``canny-aps`` uses the frame nearest to ``t``.
     progress
         Called as ``progress(done, total)`` after each batch.
     batch_size
@@ -431,7 +372,8 @@ def reconstruct_recording(
     source, ``/edges/lat_deg``, ``lon_deg``, ``easting_m``, ``northing_m`` linearly
     interpolated at ``t_us`` (NaN outside the GPS span) and the source's ``/gps``
     group copied. Root attributes: ``layout = "evvpr-edges"``, ``height``,
-    ``width``, ``model``, ``input_kind``, ``settings`` (JSON), ``source_file``,
+    ``width``, ``model``, ``input_kind`` (the kind of the model's input spec,
+    whose window is in ``settings``), ``settings`` (JSON), ``source_file``,
     ``evvpr_version``.
 
     Raises
@@ -447,6 +389,7 @@ def reconstruct_recording(
 
     from evvpr import __version__
     from evvpr.edges.registry import load_reconstructor
+    from evvpr.io.atomic import atomic_folder, atomic_output
     from evvpr.io.h5 import H5Reader
 
     started = time.perf_counter()
@@ -464,7 +407,8 @@ def reconstruct_recording(
     with H5Reader(src_h5) as reader, h5py.File(src_h5, "r") as source:
         size = reader.size
         info = reader.info()
-        is_frames = recon.input_kind == "aps"
+        spec = recon.input
+        is_frames = not spec.is_events
         if is_frames:
             if "frames" not in source or source["frames"]["t_us"].shape[0] == 0:
                 raise EmptyRecordingError(f"model {recon.name!r} needs intensity frames; the file has none", path=src_h5)
@@ -476,10 +420,13 @@ def reconstruct_recording(
                 raise EmptyRecordingError("has no events to reconstruct edges from", path=src_h5)
             height, width = size.shape
         gps = reader.gps()
-        tmp, is_h5 = _prepare_destination(dst, overwrite)
+        is_h5 = dst.suffix.lower() in (".h5", ".hdf5")
+        if is_h5 and dst.is_dir():
+            raise DestinationExistsError("is a folder, not an HDF5 file", path=dst)
         write_png = (not is_h5) if png is None else (bool(png) and not is_h5)
-        h5_path = tmp if is_h5 else tmp / "edges.h5"
-        try:
+        destination = atomic_output(dst, overwrite=overwrite) if is_h5 else atomic_folder(dst, overwrite=overwrite)
+        with destination as tmp:
+            h5_path = tmp if is_h5 else tmp / "edges.h5"
             with h5py.File(h5_path, "w") as out:
                 out.attrs.update(
                     {
@@ -487,7 +434,7 @@ def reconstruct_recording(
                         "height": height,
                         "width": width,
                         "model": recon.name,
-                        "input_kind": recon.input_kind,
+                        "input_kind": spec.kind,
                         "settings": json.dumps(recon.settings, default=str),
                         "source_file": os.fspath(src_h5),
                         "evvpr_version": __version__,
@@ -511,12 +458,11 @@ def reconstruct_recording(
                         batch = np.stack([frame_data[int(i)] for i in nearest])
                         side[start : start + len(chunk)] = frame_t[nearest]
                     else:
-                        dt, bins = int(recon.settings["dt_us"]), int(recon.settings.get("bins", 10))
                         items, counts = [], []
                         for t in chunk.tolist():
-                            events = reader.window(t - dt, t + dt)
+                            events = reader.window(t - spec.dt_us, t + spec.dt_us)
                             counts.append(len(events))
-                            items.append(represent_window(events, t, input_kind=recon.input_kind, dt_us=dt, bins=bins))
+                            items.append(spec.represent(events, t))
                         batch = np.stack(items)
                         side[start : start + len(chunk)] = counts
                     edges = np.asarray(recon(batch), np.float32)
@@ -528,13 +474,6 @@ def reconstruct_recording(
                         progress(start + len(chunk), len(times))
             if not is_h5:
                 _write_index(tmp / "edges.csv", times, write_png, gps)
-            _commit_destination(tmp, dst, is_h5)
-        except BaseException:
-            if tmp.is_dir():
-                shutil.rmtree(tmp, ignore_errors=True)
-            else:
-                tmp.unlink(missing_ok=True)
-            raise
     return EdgeOutput(dst, len(times), times, int(height), int(width), recon.name,
                       time.perf_counter() - started, write_png)
 

@@ -1,24 +1,28 @@
 """The registry of edge reconstructors: event or frame inputs to edge maps.
 
 Each entry is a frozen :class:`ReconstructorSpec`; its ``load`` returns an object
-following the :class:`Reconstructor` protocol. Built in:
+following the :class:`Reconstructor` protocol, which declares the
+:class:`~evvpr.inputs.InputSpec` it reads. Built in:
 
 - ``evreconnet-c``: Ev-ReconNet-C (:mod:`evvpr.edges.unet`) on the polarity tensor
-  (:func:`evvpr.represent.polarity_tensor`, 6 bins stacked in 12 channels), with the checkpoint shipped in
-  ``evvpr/edges/weights/`` (trained by
+  (:data:`~evvpr.inputs.SHIPPED_INPUT`: 6 bins of ``t ± 30 ms`` stacked in 12
+  channels), with the checkpoint shipped in ``evvpr/edges/weights/`` (trained by
   ``experiments/train_evreconnet_c``);
 - ``canny-aps``: Canny on the APS frame, the frame-camera baseline;
-- ``evreconnet-s``: the spiking network of :mod:`evvpr.snn.reconstruct`, listed
-  lazily (imported on first use) when that module is installed.
+- ``evreconnet-s``: the spiking network of :mod:`evvpr.snn.reconstruct` on the same
+  input, imported on first use (JAX).
+
+A checkpoint path loads through the entry whose ``checkpoint_format`` is the
+``format`` of the checkpoint's JSON (:func:`load_reconstructor`), so this module
+imports no model package until one is asked for.
 
 Other modules add entries with ``RECONSTRUCTORS.register(ReconstructorSpec(...))``
-(``load`` may be a ``"module:function"`` string, imported on first use), and other
-packages through the entry-point group ``evvpr.edge_reconstructors``.
+(``load`` may be a ``"module:function"`` string, :func:`evvpr.registry.resolve`), and
+other packages through the entry-point group ``evvpr.edge_reconstructors``.
 """
 
 from __future__ import annotations
 
-import importlib
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,7 +31,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from evvpr.registry import Registry
+from evvpr.inputs import EVENT_INPUT_KINDS, INPUT_KINDS, SHIPPED_INPUT, InputSpec, window_change
+from evvpr.registry import Registry, resolve
 
 __all__ = [
     "EVENT_INPUT_KINDS",
@@ -40,16 +45,10 @@ __all__ = [
     "load_reconstructor",
 ]
 
-#: The event inputs a network can take: Ev-ReconNet's event image (N, 1, H, W), the
-#: polarity image (N, 2, H, W), the event tensor (N, T, H, W) or the polarity tensor
-#: (N, 2T, H, W: OFF and ON of bin 0, then of bin 1, ...), all float32
-#: (:func:`evvpr.edges.data.represent_window`).
-EVENT_INPUT_KINDS = ("event_image", "polarity_image", "event_tensor", "polarity_tensor")
-#: What a reconstructor takes: an event input, or intensity frames (N, H, W) uint8.
-INPUT_KINDS = (*EVENT_INPUT_KINDS, "aps")
-
 #: The checkpoint of ``evreconnet-c`` shipped with evvpr (``.safetensors`` + ``.json``).
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "evreconnet_c"
+_EDGE_FORMAT = "evvpr-edge-checkpoint"  # evvpr.edges.checkpoint.FORMAT
+_SNN_FORMAT = "evvpr-snn-checkpoint"  # evvpr.snn.checkpoint.SNN_FORMAT
 
 
 @runtime_checkable
@@ -60,21 +59,27 @@ class Reconstructor(Protocol):
     ----------
     name
         Registry name (or checkpoint path) it was loaded as.
-    input_kind
-        One of :data:`INPUT_KINDS`.
+    input
+        What it reads (:class:`~evvpr.inputs.InputSpec`): the representation, window
+        half-width and bins of an event input, or ``InputSpec("aps")`` for frames.
     settings
-        JSON-serialisable settings recorded with its outputs (window ``dt_us`` and
-        ``bins`` for event inputs, Canny thresholds, ...).
+        JSON-serialisable settings recorded with its outputs (``input`` as a dict,
+        Canny thresholds, checkpoint hash, ...).
     """
 
     name: str
-    input_kind: str
+    input: InputSpec
 
     @property
     def settings(self) -> dict[str, Any]: ...
 
+    def with_input(self, spec: InputSpec | None = None, **changes: Any) -> Reconstructor:
+        """A new reconstructor reading ``spec`` (or its input with ``changes``); raises
+        ValueError if its weights cannot take it."""
+        ...
+
     def __call__(self, batch: np.ndarray) -> np.ndarray:
-        """Edge probabilities, float32 (N, H, W) in [0, 1], of a batch of inputs."""
+        """Edge probabilities, float32 (N, H, W) in [0, 1], of a batch of inputs (N, C, H, W)."""
         ...
 
 
@@ -88,33 +93,40 @@ class ReconstructorSpec:
         Registry key, the value of ``evvpr edges --model``.
     description
         One line for ``--help``.
-    input_kind
-        One of :data:`INPUT_KINDS`.
+    input
+        What its default weights read: an :class:`~evvpr.inputs.InputSpec`, or just
+        the kind (one of :data:`~evvpr.inputs.INPUT_KINDS`) when the window is the
+        loaded model's business.
     load
         ``load(weights=None, **options) -> Reconstructor``; ``weights`` is a checkpoint
         path replacing the default one. A ``"module:function"`` string is imported on
         first use.
     weights
         Where the default weights come from (for listings).
+    checkpoint_format
+        The ``format`` of the checkpoints this entry loads by path
+        (:func:`load_reconstructor`), or None.
     """
 
     name: str
     description: str
-    input_kind: str
+    input: InputSpec | str
     load: Callable[..., Reconstructor] | str
     weights: str = ""
+    checkpoint_format: str | None = None
 
     def __post_init__(self) -> None:
-        if self.input_kind not in INPUT_KINDS:
-            raise ValueError(f"input_kind must be one of {INPUT_KINDS}, found {self.input_kind!r}")
+        if not isinstance(self.input, InputSpec) and self.input not in INPUT_KINDS:
+            raise ValueError(f"input must be an InputSpec or one of {INPUT_KINDS}, found {self.input!r}")
+
+    @property
+    def kind(self) -> str:
+        """The input kind (one of :data:`~evvpr.inputs.INPUT_KINDS`)."""
+        return self.input.kind if isinstance(self.input, InputSpec) else self.input
 
     def build(self, weights: str | os.PathLike[str] | None = None, **options: Any) -> Reconstructor:
         """Call :attr:`load` (importing it first if it is a string)."""
-        load = self.load
-        if isinstance(load, str):
-            module, _, attr = load.partition(":")
-            load = getattr(importlib.import_module(module), attr)
-        return load(weights=weights, **options)
+        return resolve(self.load)(weights=weights, **options)
 
 
 RECONSTRUCTORS: Registry[ReconstructorSpec] = Registry(
@@ -129,13 +141,11 @@ class UNetReconstructor:
     ----------
     model
         The network (put in eval mode; dropout off).
+    input
+        What it reads, as trained: an event :class:`~evvpr.inputs.InputSpec` whose
+        channels are the network's input channels.
     name
         Name recorded with outputs.
-    input_kind
-        One of :data:`EVENT_INPUT_KINDS` (Ev-ReconNet-C: ``"event_image"``).
-    dt_us, bins
-        The representation window (half-width, microseconds) and time bins the model
-        was trained with.
     batch_size
         Images per forward pass. On CPU one image at a time is fastest
         (``benchmarks/bench_edges.py``: larger batches overflow the caches).
@@ -147,16 +157,18 @@ class UNetReconstructor:
         probabilities (test-time augmentation, twice the compute; the training crops
         are flipped at random). On the synthetic validation world it adds 0.004 MS-SSIM
         to the shipped model (``experiments/train_evreconnet_c``).
+    metadata
+        The checkpoint's JSON document (its ``git`` and ``sha256`` go into :attr:`settings`).
     """
+
+    __slots__ = ("model", "name", "input", "batch_size", "device", "flip_average", "metadata")
 
     def __init__(
         self,
         model,
         *,
+        input: InputSpec,
         name: str = "evreconnet-c",
-        input_kind: str = "event_image",
-        dt_us: int = 100_000,
-        bins: int = 10,
         batch_size: int = 1,
         device: str = "cpu",
         flip_average: bool = False,
@@ -164,11 +176,13 @@ class UNetReconstructor:
     ) -> None:
         import torch
 
+        if not isinstance(input, InputSpec) or not input.is_events:
+            raise ValueError(f"a U-Net reads an event input (InputSpec of {EVENT_INPUT_KINDS}), found {input!r}")
+        if input.channels != model.config.in_channels:
+            raise ValueError(f"{name} takes {model.config.in_channels} input channel(s); {input} has {input.channels}")
         self.model = model.to(device, memory_format=torch.channels_last).eval()
         self.name = name
-        self.input_kind = input_kind
-        self.dt_us = int(dt_us)
-        self.bins = int(bins)
+        self.input = input
         self.batch_size = int(batch_size)
         self.device = torch.device(device)
         self.flip_average = bool(flip_average)
@@ -177,13 +191,21 @@ class UNetReconstructor:
     @property
     def settings(self) -> dict[str, Any]:
         return {
-            "dt_us": self.dt_us,
-            "bins": self.bins,
+            "input": self.input.to_dict(),
             "flip_average": self.flip_average,
             "architecture": self.model.config.to_dict(),
             "git": self.metadata.get("git"),
             "sha256": self.metadata.get("sha256"),
         }
+
+    def with_input(self, spec: InputSpec | None = None, **changes: Any) -> UNetReconstructor:
+        """The same network reading ``spec``, or its input with ``changes`` (e.g.
+        ``dt_us=15_000``); only the window half-width may change (ValueError otherwise)."""
+        return UNetReconstructor(
+            self.model, input=window_change(self.input, spec, name=self.name, **changes), name=self.name,
+            batch_size=self.batch_size, device=str(self.device), flip_average=self.flip_average,
+            metadata=self.metadata,
+        )
 
     def __call__(self, batch: np.ndarray) -> np.ndarray:
         import torch
@@ -208,23 +230,19 @@ def _load_unet(weights: str | os.PathLike[str] | None = None, *, name: str = "ev
     from evvpr.edges.checkpoint import CheckpointError, checkpoint_paths, load_checkpoint
 
     path = SHIPPED_WEIGHTS if weights is None else Path(weights)
-    if weights is None and not checkpoint_paths(path)[0].is_file():
+    st_path, json_path = checkpoint_paths(path)
+    if weights is None and not st_path.is_file():
         raise CheckpointError(
             "evvpr ships no evreconnet-c weights in this installation; train them with "
             "`evvpr train-edges experiments/train_evreconnet_c/config.toml` and pass the checkpoint path",
-            path=checkpoint_paths(path)[0],
+            path=st_path,
         )
     checkpoint = load_checkpoint(path)
-    representation = checkpoint.config.get("input", {})
-    return UNetReconstructor(
-        checkpoint.model,
-        name=name,
-        input_kind=representation.get("kind", "event_image"),
-        dt_us=representation.get("dt_us", 100_000),
-        bins=representation.get("bins", 10),
-        metadata=checkpoint.config,
-        **options,
-    )
+    if checkpoint.input is None:
+        raise CheckpointError("has no 'input' (the representation and window the network was trained on)",
+                              path=json_path)
+    return UNetReconstructor(checkpoint.model, input=checkpoint.input, name=name, metadata=checkpoint.config,
+                             **options)
 
 
 def _load_canny(weights: str | os.PathLike[str] | None = None, **options: Any):
@@ -236,13 +254,14 @@ def _load_canny(weights: str | os.PathLike[str] | None = None, **options: Any):
 
 
 def load_reconstructor(model: str | os.PathLike[str], **options: Any) -> Reconstructor:
-    """A reconstructor by registry name, or an Ev-ReconNet-C checkpoint by path.
+    """A reconstructor by registry name, or a checkpoint by path.
 
     Parameters
     ----------
     model
         A name in :data:`RECONSTRUCTORS` (``evreconnet-c``, ``canny-aps``, ...), or the
-        path of a checkpoint (``NAME``, ``NAME.safetensors`` or ``NAME.json``).
+        path of a checkpoint (``NAME``, ``NAME.safetensors`` or ``NAME.json``), loaded by
+        the entry whose ``checkpoint_format`` is the checkpoint's ``format``.
     options
         Passed to the spec's ``load`` (``batch_size``, ``device``, Canny thresholds ...).
 
@@ -251,30 +270,23 @@ def load_reconstructor(model: str | os.PathLike[str], **options: Any) -> Reconst
     RegistryError
         If ``model`` is neither a known name nor an existing checkpoint; the message
         lists the names.
+    CheckpointError
+        If the checkpoint is invalid, or no entry loads its format.
     """
-    from evvpr.edges.checkpoint import checkpoint_paths
+    from evvpr.checkpoint import CheckpointError, checkpoint_paths, read_document
 
     if isinstance(model, str) and model in RECONSTRUCTORS:
         return RECONSTRUCTORS.get(model).build(**options)
     st_path, json_path = checkpoint_paths(model)
     if st_path.is_file() or json_path.is_file():
-        if _checkpoint_format(json_path) == "evvpr-snn-checkpoint":
-            from evvpr.snn.reconstruct import load_snn_reconstructor
-
-            return load_snn_reconstructor(model, name=os.fspath(model), **options)
-        return _load_unet(model, name=os.fspath(model), **options)
+        found = read_document(json_path).get("format")
+        specs = [spec for spec in RECONSTRUCTORS if spec.checkpoint_format is not None]
+        for spec in specs:
+            if spec.checkpoint_format == found:
+                return spec.build(model, name=os.fspath(model), **options)
+        known = ", ".join(sorted({spec.checkpoint_format for spec in specs}))
+        raise CheckpointError(f"format {found!r} is not one of a reconstructor's ({known})", path=json_path)
     return RECONSTRUCTORS.get(os.fspath(model)).build(**options)  # raises, listing the names
-
-
-def _checkpoint_format(json_path) -> str | None:
-    """The ``format`` field of a checkpoint's JSON, if it is readable."""
-    import json
-
-    try:
-        document = json.loads(json_path.read_text())
-    except (OSError, ValueError):
-        return None
-    return document.get("format") if isinstance(document, dict) else None
 
 
 def _register_builtins() -> None:
@@ -282,32 +294,30 @@ def _register_builtins() -> None:
         ReconstructorSpec(
             "evreconnet-c",
             "Ev-ReconNet-C: U-Net on the polarity tensor (OFF and ON counts of 6 time bins)",
-            "polarity_tensor",
+            SHIPPED_INPUT,
             _load_unet,
             "evvpr/edges/weights/evreconnet_c (trained on the synthetic world)",
+            checkpoint_format=_EDGE_FORMAT,
         )
     )
     RECONSTRUCTORS.register(
         ReconstructorSpec(
             "canny-aps",
             "Canny edges of the APS (or video) frame nearest each time: the frame-camera baseline",
-            "aps",
+            InputSpec("aps"),
             _load_canny,
         )
     )
-    # Ev-ReconNet-S lives in evvpr.snn (JAX); listed here lazily so that its name works
-    # without importing it first. evvpr.snn.reconstruct registers the same entry when
-    # imported and skips it when present.
-    if (Path(__file__).resolve().parents[1] / "snn" / "reconstruct.py").is_file():
-        RECONSTRUCTORS.register(
-            ReconstructorSpec(
-                "evreconnet-s",
-                "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the polarity tensor (T bins)",
-                "polarity_tensor",
-                "evvpr.snn.reconstruct:load_snn_reconstructor",
-                "evvpr/edges/weights/evreconnet_s (converted from evreconnet-c, retrained on the synthetic world)",
-            )
+    RECONSTRUCTORS.register(
+        ReconstructorSpec(
+            "evreconnet-s",
+            "Ev-ReconNet-S: the U-Net converted to spiking neurons and retrained, on the CNN's polarity tensor",
+            SHIPPED_INPUT,
+            "evvpr.snn.reconstruct:load_snn_reconstructor",
+            "evvpr/edges/weights/evreconnet_s (converted from evreconnet-c, retrained on the synthetic world)",
+            checkpoint_format=_SNN_FORMAT,
         )
+    )
 
 
 _register_builtins()

@@ -38,6 +38,7 @@ import numpy as np
 from evvpr.edges.canny import CannyConfig
 from evvpr.edges.data import EdgePairs, PairsConfig, build_pairs
 from evvpr.edges.unet import UNetConfig
+from evvpr.inputs import SHIPPED_INPUT, InputSpec
 
 __all__ = ["TrainConfig", "TrainResult", "LR_SCHEDULES", "learning_rate", "load_train_config", "train_edges",
            "evaluate_pairs"]
@@ -61,7 +62,8 @@ class TrainConfig:
     name
         Model name recorded in the checkpoints.
     model
-        Architecture.
+        Architecture; by default :class:`~evvpr.edges.unet.UNetConfig` with the input
+        channels of ``pairs``.
     pairs
         Representation and targets of the pairs.
     epochs
@@ -98,7 +100,7 @@ class TrainConfig:
     val_files: tuple[str, ...] = ()
     out_dir: str = "runs/evreconnet_c"
     name: str = "evreconnet-c"
-    model: UNetConfig = UNetConfig()
+    model: UNetConfig | None = None
     pairs: PairsConfig = PairsConfig()
     epochs: int = 100
     lr: float = 1e-3
@@ -115,6 +117,8 @@ class TrainConfig:
     resume: bool = False
 
     def __post_init__(self) -> None:
+        if self.model is None:
+            object.__setattr__(self, "model", UNetConfig(in_channels=self.pairs.channels))
         object.__setattr__(self, "train_files", tuple(os.fspath(p) for p in self.train_files))
         object.__setattr__(self, "val_files", tuple(os.fspath(p) for p in self.val_files))
         if not self.train_files:
@@ -137,7 +141,7 @@ class TrainConfig:
             raise ValueError(f"ms_ssim_weight must be >= 0, found {self.ms_ssim_weight}")
         if self.model.in_channels != self.pairs.channels:
             raise ValueError(
-                f"the model takes {self.model.in_channels} channel(s) but {self.pairs.input_kind} inputs have "
+                f"the model takes {self.model.in_channels} channel(s) but the {self.pairs.input} has "
                 f"{self.pairs.channels}"
             )
 
@@ -181,7 +185,9 @@ def load_train_config(path: str | os.PathLike[str], **overrides: Any) -> TrainCo
 
     Layout: top-level ``name`` and ``out_dir``; tables ``[data]`` (``train``, ``val``:
     lists of paths or glob patterns, and :class:`~evvpr.edges.data.PairsConfig`
-    fields, with ``[data.canny]``; files a pattern matches that end in
+    fields, with ``[data.canny]``, and the pairs' input as ``input_kind``, ``dt_us``
+    and ``bins`` (read for the tensors only), each missing one taken from
+    :data:`~evvpr.inputs.SHIPPED_INPUT`; files a pattern matches that end in
     ``edges_suffix``, the synthetic world's stored edge maps, are skipped),
     ``[model]`` (:class:`~evvpr.edges.unet.UNetConfig`) and ``[train]`` (the other
     fields). Relative paths are relative to the TOML file.
@@ -206,7 +212,9 @@ def load_train_config(path: str | os.PathLike[str], **overrides: Any) -> TrainCo
     val_files = _expand(data.pop("val", []), base, "val", skip)
     if "canny" in data:
         data["canny"] = CannyConfig(**data["canny"])
-    pairs = PairsConfig(**data)
+    spec = InputSpec.of(data.pop("input_kind", SHIPPED_INPUT.kind), data.pop("dt_us", SHIPPED_INPUT.dt_us),
+                        data.pop("bins", SHIPPED_INPUT.bins))
+    pairs = PairsConfig(input=spec, **data)
     model = doc.get("model", {})
     model = UNetConfig(**{k: (tuple(v) if k == "widths" else v) for k, v in model.items()})
     if "in_channels" not in doc.get("model", {}):
@@ -396,9 +404,10 @@ def train_edges(config: TrainConfig | str | os.PathLike[str], *, progress: bool 
     import torch.nn.functional as F
     from tqdm.auto import tqdm
 
-    from evvpr.edges.checkpoint import git_state, load_checkpoint, save_checkpoint
+    from evvpr.edges.checkpoint import load_checkpoint, save_checkpoint
     from evvpr.edges.unet import build_unet
     from evvpr.metrics.ssim import ms_ssim, ms_ssim_min_size, ssim
+    from evvpr.provenance import git_state
 
     if not isinstance(config, TrainConfig):
         config = load_train_config(config)
@@ -412,7 +421,7 @@ def train_edges(config: TrainConfig | str | os.PathLike[str], *, progress: bool 
     steps = config.steps_per_epoch or math.ceil(len(train_pairs) / config.batch_size)
     base_config = {
         "name": config.name,
-        "input": {"kind": config.pairs.input_kind, "dt_us": config.pairs.dt_us, "bins": config.pairs.bins},
+        "input": config.pairs.input.to_dict(),
         "data": {
             "train": train_pairs.manifest,
             "val": None if val_on_train else val_pairs.manifest,

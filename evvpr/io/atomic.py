@@ -7,6 +7,7 @@ an existing destination is replaced only when asked.
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -14,7 +15,7 @@ from pathlib import Path
 
 from evvpr.errors import DestinationExistsError
 
-__all__ = ["atomic_output", "temporary_sibling", "commit", "refuse_existing"]
+__all__ = ["atomic_output", "atomic_folder", "temporary_sibling", "commit", "refuse_existing"]
 
 
 def refuse_existing(path: str | os.PathLike[str], overwrite: bool) -> Path:
@@ -78,3 +79,35 @@ def atomic_output(path: str | os.PathLike[str], *, overwrite: bool = False) -> I
         tmp.unlink(missing_ok=True)
         raise
     commit(tmp, dst, overwrite=overwrite)
+
+
+@contextmanager
+def atomic_folder(path: str | os.PathLike[str], *, overwrite: bool = False) -> Iterator[Path]:
+    """Yield a new temporary folder to fill; on success it becomes the folder ``path``.
+
+    Raises :class:`DestinationExistsError` before anything is written if ``path``
+    exists and ``overwrite`` is false. With ``overwrite`` an existing ``path`` is moved
+    aside, replaced, then deleted. On any exception the temporary folder is removed
+    and ``path`` is left as it was. The folder gets the permissions of an ordinary new
+    folder (``0o777`` less the umask).
+    """
+    dst = refuse_existing(path, overwrite)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", suffix=".part", dir=dst.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)
+    if not (dst.exists() or dst.is_symlink()):
+        os.replace(tmp, dst)
+        return
+    if not overwrite:  # appeared in the meantime: never clobbered
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DestinationExistsError("exists; pass overwrite=True (CLI: --overwrite) to replace it", path=dst)
+    old = dst.with_name(f".{dst.name}.old-{os.getpid()}")
+    os.replace(dst, old)
+    os.replace(tmp, dst)
+    shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink(missing_ok=True)

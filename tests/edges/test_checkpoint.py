@@ -18,6 +18,7 @@ from evvpr.edges.checkpoint import (
 from evvpr.edges.registry import RECONSTRUCTORS, load_reconstructor
 from evvpr.edges.unet import UNetConfig, build_unet
 from evvpr.errors import EvvprError, RegistryError
+from evvpr.inputs import SHIPPED_INPUT, InputSpec
 
 SMALL = UNetConfig(widths=(4, 8))
 
@@ -136,7 +137,8 @@ def test_a_checkpoint_path_loads_as_a_reconstructor(saved):
 
     model, path = saved
     recon = load_reconstructor(path)
-    assert recon.input_kind == "event_image" and recon.settings["dt_us"] == 50_000
+    assert recon.input == InputSpec("event_image", 50_000, 1)  # bins of an image: 1 when not stored
+    assert recon.settings["input"] == {"kind": "event_image", "dt_us": 50_000, "bins": 1}
     x = np.random.default_rng(0).standard_normal((3, 1, 24, 40)).astype(np.float32)
     out = recon(x)
     assert out.shape == (3, 24, 40) and out.dtype == np.float32
@@ -155,8 +157,8 @@ def test_shipped_evreconnet_c_loads_by_name():
     assert recon.model.config == UNetConfig(in_channels=12)  # 6 time bins x OFF, ON
     config = read_checkpoint_config(SHIPPED_WEIGHTS)
     # the window it was trained on: t +- 30 ms, the span of events the synthetic worlds simulate
-    assert recon.settings["dt_us"] == config["input"]["dt_us"] == 30_000
-    assert (recon.input_kind, recon.bins) == ("polarity_tensor", 6)
+    assert recon.input == InputSpec.from_dict(config["input"]) == SHIPPED_INPUT
+    assert recon.settings["input"] == {"kind": "polarity_tensor", "dt_us": 30_000, "bins": 6}
     assert config["command"].startswith("uv run python experiments/train_evreconnet_c/run.py")
     assert not config["has_training_state"]
     out = recon(np.zeros((1, 12, 260, 346), np.float32))
@@ -165,8 +167,8 @@ def test_shipped_evreconnet_c_loads_by_name():
 
 def test_registry_names_and_unknown_names():
     assert {"evreconnet-c", "canny-aps"} <= set(RECONSTRUCTORS.names())
-    assert RECONSTRUCTORS.get("canny-aps").input_kind == "aps"
-    assert RECONSTRUCTORS.get("evreconnet-c").input_kind == load_reconstructor("evreconnet-c").input_kind
-    assert RECONSTRUCTORS.get("evreconnet-s").input_kind == load_reconstructor("evreconnet-s").input_kind
+    assert RECONSTRUCTORS.get("canny-aps").input == load_reconstructor("canny-aps").input == InputSpec("aps")
+    assert RECONSTRUCTORS.get("evreconnet-c").input == load_reconstructor("evreconnet-c").input == SHIPPED_INPUT
+    assert RECONSTRUCTORS.get("evreconnet-s").input == load_reconstructor("evreconnet-s").input == SHIPPED_INPUT
     with pytest.raises(RegistryError, match="unknown edge reconstructor .e2vid.; available: .*evreconnet-c.*canny-aps"):
         load_reconstructor("e2vid")

@@ -35,12 +35,14 @@ from evvpr.edges.train import TrainConfig, learning_rate, load_train_config, tra
 from evvpr.edges.unet import UNetConfig
 from evvpr.errors import DestinationExistsError
 from evvpr.events import Events, SensorSize
+from evvpr.inputs import SHIPPED_INPUT, InputSpec
 from evvpr.io.h5 import H5Reader, H5Writer
 from evvpr.io.source import Chunk, Frames, Gps
 from evvpr.sampling import resolve_sample_times
 
 SIZE = SensorSize(48, 64)
 DT_US = 5_000  # event window half-width used with the fixture (the rectangle moves 1 px / 4 ms)
+IMAGE = InputSpec("event_image", DT_US)  # Ev-ReconNet's event image of t +- DT_US
 TINY = UNetConfig(widths=(4, 8))
 
 
@@ -101,7 +103,7 @@ def recordings(tmp_path_factory) -> list[Path]:
 def _tiny_config(recordings, out_dir, **kw) -> TrainConfig:
     settings = dict(
         train_files=recordings[:2], val_files=recordings[2:], out_dir=str(out_dir), model=TINY,
-        pairs=PairsConfig(target="canny", dt_us=DT_US, canny=CannyConfig(sigma=1.0, low=0.05, high=0.2)),
+        pairs=PairsConfig(target="canny", input=IMAGE, canny=CannyConfig(sigma=1.0, low=0.05, high=0.2)),
         epochs=2, batch_size=4, crop=(32, 32), steps_per_epoch=3, seed=0, val_max=4, threads=1,
     )
     settings.update(kw)
@@ -129,7 +131,7 @@ def test_canny_finds_a_step_edge_where_it_is():
 
 # ====================================================================== pairs
 def test_pairs_from_frames_match_a_numpy_event_image_and_canny(recordings):
-    config = PairsConfig(target="canny", dt_us=DT_US)
+    config = PairsConfig(target="canny", input=IMAGE)
     pairs = build_pairs(recordings[:1], config)
     with H5Reader(recordings[0]) as reader:
         frames = reader.frames()
@@ -155,7 +157,7 @@ def test_pairs_from_frames_match_a_numpy_event_image_and_canny(recordings):
 def test_polarity_image_pairs_train_a_two_channel_model_that_reconstructs(recordings, tmp_path):
     """OFF and ON counts (channels 0, 1) standardised together, from pairs to a trained
     checkpoint that ``load_reconstructor`` and ``reconstruct_recording`` read back."""
-    pairs_config = PairsConfig(target="canny", dt_us=DT_US, input_kind="polarity_image",
+    pairs_config = PairsConfig(target="canny", input=InputSpec("polarity_image", DT_US),
                                canny=CannyConfig(sigma=1.0, low=0.05, high=0.2))
     assert pairs_config.channels == 2
     pairs = build_pairs(recordings[2:], pairs_config)
@@ -168,13 +170,13 @@ def test_polarity_image_pairs_train_a_two_channel_model_that_reconstructs(record
     np.add.at(counts, ((all_events.p[sel] > 0).astype(int), all_events.y[sel], all_events.x[sel]), 1)
     assert counts[0].sum() > 0 and counts[1].sum() > 0  # both polarities fire
     np.testing.assert_allclose(pairs.inputs[3], (counts - counts.mean()) / counts.std(), rtol=1e-5, atol=1e-5)
-    with pytest.raises(ValueError, match="takes 1 channel.*polarity_image inputs have 2"):
+    with pytest.raises(ValueError, match="takes 1 channel.*polarity_image of t ± 5 ms in 1 bin.* has 2"):
         _tiny_config(recordings, tmp_path, pairs=pairs_config)
     config = _tiny_config(recordings, tmp_path / "polarity", pairs=pairs_config, epochs=1,
                           model=replace(TINY, in_channels=2))
     result = train_edges(config, progress=False)
     recon = load_reconstructor(result.best)
-    assert recon.input_kind == "polarity_image" and recon.dt_us == DT_US
+    assert recon.input == InputSpec("polarity_image", DT_US, 1)
     out = reconstruct_recording(recordings[2], tmp_path / "edges.h5", model=recon, times_us=pairs.t_us)
     stored = read_edges(out.path)
     assert stored["attrs"]["input_kind"] == "polarity_image"
@@ -190,7 +192,7 @@ def test_pairs_from_stored_edges_beside_the_recording(recordings, tmp_path):
     with h5py.File(tmp_path / "world_edges.h5", "w") as f:
         f["edges/t_us"] = t
         f["edges/data"] = stored
-    pairs = build_pairs([rec], PairsConfig(target="edges", dt_us=DT_US, stride=2, max_per_file=4))
+    pairs = build_pairs([rec], PairsConfig(target="edges", input=IMAGE, stride=2, max_per_file=4))
     assert len(pairs) == 4
     np.testing.assert_array_equal(pairs.targets, stored[: len(pairs)])
     assert pairs.manifest["files"][0]["targets_path"].endswith("world_edges.h5")
@@ -199,13 +201,13 @@ def test_pairs_from_stored_edges_beside_the_recording(recordings, tmp_path):
 def test_empty_or_incomplete_recordings_raise(tmp_path):
     empty = write_recording(tmp_path / "empty.h5", events=False)
     with pytest.raises(EmptyRecordingError, match="no events") as info:
-        build_pairs([empty], PairsConfig(dt_us=DT_US))
+        build_pairs([empty], PairsConfig(input=IMAGE))
     assert info.value.path == str(empty)
     no_frames = write_recording(tmp_path / "noframes.h5", frames=False)
     with pytest.raises(EmptyRecordingError, match="needs intensity frames /frames"):
-        build_pairs([no_frames], PairsConfig(dt_us=DT_US))
+        build_pairs([no_frames], PairsConfig(input=IMAGE))
     with pytest.raises(EmptyRecordingError, match="_edges.h5 beside it"):
-        build_pairs([no_frames], PairsConfig(target="edges", dt_us=DT_US))
+        build_pairs([no_frames], PairsConfig(target="edges", input=IMAGE))
     with pytest.raises(EmptyRecordingError, match="has no events to reconstruct"):
         reconstruct_recording(empty, tmp_path / "out.h5", model=_tiny_recon(), times_us=[1000])
     with pytest.raises(EmptyRecordingError, match="needs intensity frames"):
@@ -218,7 +220,7 @@ def _tiny_recon():
     from evvpr.edges.registry import UNetReconstructor
     from evvpr.edges.unet import build_unet
 
-    return UNetReconstructor(build_unet(TINY, seed=0), dt_us=DT_US)
+    return UNetReconstructor(build_unet(TINY, seed=0), input=IMAGE)
 
 
 def test_flip_average_is_the_mean_of_the_image_and_its_mirror():
@@ -226,8 +228,8 @@ def test_flip_average_is_the_mean_of_the_image_and_its_mirror():
     from evvpr.edges.unet import build_unet
 
     model = build_unet(TINY, seed=0)
-    plain = UNetReconstructor(model, dt_us=DT_US)
-    averaged = UNetReconstructor(model, dt_us=DT_US, flip_average=True, batch_size=2)
+    plain = UNetReconstructor(model, input=IMAGE)
+    averaged = UNetReconstructor(model, input=IMAGE, flip_average=True, batch_size=2)
     x = np.random.default_rng(0).normal(size=(3, 1, 48, 64)).astype(np.float32)
     mirrored = np.ascontiguousarray(x[..., ::-1])
     assert np.abs(plain(mirrored)[..., ::-1] - plain(x)).max() > 1e-3  # the network alone is not symmetric
@@ -249,7 +251,9 @@ out_dir = "ckpt"
 train = ["{recordings[0]}", "{recordings[1]}"]
 val = ["{recordings[2]}"]
 target = "canny"
+input_kind = "event_image"
 dt_us = {DT_US}
+bins = 10  # read for the tensors only: an image has 1
 [data.canny]
 sigma = 1.0
 low = 0.05
@@ -277,7 +281,7 @@ def test_training_from_toml_writes_checkpoints_with_their_provenance(trained, re
     assert result.n_train == 22 and result.n_val == 4
     config = read_checkpoint_config(result.last)
     assert config["name"] == "evreconnet-c-test"
-    assert config["input"] == {"kind": "event_image", "dt_us": DT_US, "bins": 10}
+    assert config["input"] == {"kind": "event_image", "dt_us": DT_US, "bins": 1}
     assert config["training"]["lr"] == 1e-3 and config["training"]["optimizer"] == "Adam"
     assert config["training"]["epoch"] == 2 and config["training"]["crop"] == [32, 32]
     assert [f["path"] for f in config["data"]["train"]["files"]] == [str(r) for r in recordings[:2]]
@@ -338,8 +342,10 @@ def test_cosine_learning_rate(recordings, tmp_path):
 
 
 def test_config_errors_are_clear(recordings, tmp_path):
-    with pytest.raises(ValueError, match="takes 1 channel.*event_tensor inputs have 10"):
-        _tiny_config(recordings, tmp_path, pairs=PairsConfig(input_kind="event_tensor"))
+    with pytest.raises(ValueError, match="takes 1 channel.*event_tensor of t ± 5 ms in 10 bin.* has 10"):
+        _tiny_config(recordings, tmp_path, pairs=PairsConfig(input=InputSpec("event_tensor", DT_US, 10)))
+    with pytest.raises(ValueError, match="input must be an event InputSpec"):
+        PairsConfig(input=InputSpec("aps"))
     bad = tmp_path / "bad.toml"
     bad.write_text('[data]\ntrain = ["x.h5"]\n[train]\nepochs = 1\nlearning_rate = 0.1\n')
     with pytest.raises(ValueError, match=r"unknown keys \['learning_rate'\] in \[train\]"):
@@ -347,6 +353,20 @@ def test_config_errors_are_clear(recordings, tmp_path):
     bad.write_text('[data]\ntrain = ["missing_*.h5"]\n')
     with pytest.raises(FileNotFoundError, match="matches no file"):
         load_train_config(bad)
+
+
+def test_training_configs_read_the_input_keys_and_default_to_the_shipped_input(recordings, tmp_path):
+    toml = tmp_path / "config.toml"
+    toml.write_text(f'[data]\ntrain = ["{recordings[0]}"]\n')
+    config = load_train_config(toml)
+    assert config.pairs.input == SHIPPED_INPUT and config.model.in_channels == SHIPPED_INPUT.channels == 12
+    toml.write_text(f'[data]\ntrain = ["{recordings[0]}"]\ninput_kind = "event_tensor"\ndt_us = 7000\n')
+    assert load_train_config(toml).pairs.input == InputSpec("event_tensor", 7_000, SHIPPED_INPUT.bins)
+    toml.write_text(f'[data]\ntrain = ["{recordings[0]}"]\ninput_kind = "polarity_image"\nbins = 4\n')
+    config = load_train_config(toml)
+    assert config.pairs.input == InputSpec("polarity_image", SHIPPED_INPUT.dt_us, 1)  # images have 1 bin
+    assert config.pairs.to_dict()["input"] == {"kind": "polarity_image", "dt_us": 30_000, "bins": 1}
+    assert TrainConfig(train_files=recordings[:1]).model.in_channels == 12  # the default model fits the pairs
 
 
 # ============================================================ reconstruction
@@ -372,10 +392,10 @@ def test_reconstruct_recording_to_hdf5_and_pngs(trained, recordings, tmp_path):
     np.testing.assert_array_equal(stored["n_events"], expected_counts)
     np.testing.assert_allclose(stored["easting_m"], np.interp(times, gps.t_us, gps.easting_m))
     assert stored["attrs"]["input_kind"] == "event_image"
-    assert json.loads(stored["attrs"]["settings"])["dt_us"] == DT_US
+    assert json.loads(stored["attrs"]["settings"])["input"] == IMAGE.to_dict()
     # the same model through the checkpoint path, straight on the pairs: identical images
     recon = load_reconstructor(result.best)
-    pairs = build_pairs([src], PairsConfig(dt_us=DT_US))
+    pairs = build_pairs([src], PairsConfig(input=IMAGE))
     direct = reconstruct_recording(src, tmp_path / "at_frames.h5", model=recon, times_us=pairs.t_us)
     np.testing.assert_array_equal(
         read_edges(direct.path)["data"], np.rint(recon(pairs.inputs) * 255).astype(np.uint8)
@@ -407,8 +427,8 @@ def test_canny_aps_uses_the_nearest_frame(recordings, tmp_path):
 
 def test_failed_reconstruction_leaves_nothing(recordings, tmp_path):
     class Failing:
-        name, input_kind = "failing", "event_image"
-        settings = {"dt_us": DT_US, "bins": 10}
+        name, input = "failing", IMAGE
+        settings = {"input": IMAGE.to_dict()}
         calls = 0
 
         def __call__(self, batch):
@@ -427,8 +447,8 @@ def test_failed_reconstruction_leaves_nothing(recordings, tmp_path):
 
 # ================================================================= real data
 def test_edges_of_a_real_dvxplorer_recording(real_file, tmp_path):
+    from evvpr.io.convert import convert
     from evvpr.io.formats import FORMATS
-    from evvpr.pipeline import convert
 
     path = real_file("dvxplorer_320x240.aedat4")
     if "aedat4" not in FORMATS:
@@ -445,11 +465,11 @@ def test_edges_of_a_real_dvxplorer_recording(real_file, tmp_path):
 
 
 def test_edges_of_a_simulated_real_video(real_file, trained, tmp_path):
-    simulator = pytest.importorskip("sim.simulator")
+    files = pytest.importorskip("sim.files")
     video = real_file("street_240x180.avi")
     stamps = real_file("street_240x180_timestamps.txt")
     h5 = tmp_path / "street.h5"
-    simulator.simulate_file(video, h5, timestamps=stamps, upsample="none", seed=0)
+    files.simulate_file(video, h5, timestamps=stamps, upsample="none", seed=0)
     with H5Reader(h5) as reader:
         frames = reader.frames()
         assert reader.size == SensorSize(180, 240)

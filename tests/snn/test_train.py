@@ -16,9 +16,12 @@ from converters import ConvertConfig, convert
 from evvpr.edges.checkpoint import CheckpointError, save_checkpoint
 from evvpr.edges.registry import RECONSTRUCTORS
 from evvpr.edges.unet import UNetConfig, build_unet
-from evvpr.snn.network import TensorShapeError, rate_forward
+from evvpr.snn.network import TensorShapeError
+from evvpr.snn.rate import rate_forward
 from evvpr.edges.checkpoint import file_sha256
-from evvpr.snn.train import FitConfig, fit, load_network, save_network
+from evvpr.inputs import InputSpec
+from evvpr.snn.checkpoint import load_network, save_network
+from evvpr.snn.train import FitConfig, fit
 
 
 def _data(n=4, bins=2, hw=(16, 16), seed=0):
@@ -84,7 +87,8 @@ def test_losses_against_torch(net):
     import jax
 
     from evvpr.metrics.ssim import ms_ssim
-    from evvpr.snn.network import prepare_input, simulate
+    from evvpr.snn.presentation import prepare_input
+    from evvpr.snn.simulation import simulate
     from evvpr.snn.train import loss_fn
 
     x, y = _data(n=2, hw=(164, 170), seed=4)
@@ -173,12 +177,12 @@ def test_reconstructor_is_registered(net, tmp_path):
     assert "evreconnet-s" in RECONSTRUCTORS
     save_network(tmp_path / "s", net, config={"input": {"kind": "event_tensor", "dt_us": 50_000, "bins": 2}})
     model = RECONSTRUCTORS.get("evreconnet-s").build(weights=tmp_path / "s", batch_size=3)
-    assert isinstance(model, rec.SNNReconstructor) and model.input_kind == "event_tensor"
+    assert isinstance(model, rec.SNNReconstructor) and model.input == InputSpec("event_tensor", 50_000, 2)
     x, _ = _data(n=3, hw=(10, 9))
     out = model(x)
     assert out.shape == (3, 10, 9) and out.dtype == np.float32 and ((out >= 0) & (out <= 1)).all()
     np.testing.assert_array_equal(out, model(x))  # seeded voltages: the same edges twice
-    assert model.settings["dt_us"] == 50_000 and model.settings["bins"] == 2
+    assert model.settings["input"] == {"kind": "event_tensor", "dt_us": 50_000, "bins": 2}
     with pytest.raises(TensorShapeError, match="T = 2 bins"):
         model(np.zeros((1, 5, 10, 9), np.float32))
     _ = jax  # JAX is used through the reconstructor
