@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 import tomllib
 from pathlib import Path
@@ -46,11 +45,14 @@ def main() -> None:
     from converters.normalize import data_scales, scale_firing_rates
     from evvpr import energy
     from evvpr.edges.data import PairsConfig, build_pairs
-    from evvpr.snn.train import evaluate, load_network
+    from evvpr.inputs import InputSpec
+    from evvpr.io.atomic import atomic_output
+    from evvpr.provenance import machine
+    from evvpr.snn.checkpoint import load_network
+    from evvpr.snn.train import evaluate
 
     net, doc = load_network(args.weights)
-    pairs_cfg = PairsConfig(target="edges", input_kind=doc["input"]["kind"], dt_us=doc["input"]["dt_us"],
-                            bins=doc["input"]["bins"])
+    pairs_cfg = PairsConfig(target="edges", input=InputSpec.from_dict(doc["input"]))
     test_all = build_pairs(recordings(world(d["test_seed"], roots)), pairs_cfg)
     test = test_all.subset(places(test_all, d["test_places"]))
     val = build_pairs(recordings(world(d["val_seed"], roots)), pairs_cfg)
@@ -80,10 +82,10 @@ def main() -> None:
         "held_out_pairs": len(test), "energy_frames": nf, "steps": int(net.config.bins * net.config.steps_per_bin),
         "rows": rows,
         "total_s": time.perf_counter() - started,
-        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
-                    "load_average": os.getloadavg()},
+        "machine": {**machine(("jax",)), "load_average": os.getloadavg()},
     }
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
+    with atomic_output(args.out, overwrite=True) as tmp:
+        tmp.write_text(json.dumps(out, indent=2) + "\n")
 
 
 if __name__ == "__main__":

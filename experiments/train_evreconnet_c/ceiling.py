@@ -33,6 +33,7 @@ def main() -> None:
 
     from evvpr.edges.data import PairsConfig, build_pairs
     from evvpr.edges.registry import load_reconstructor
+    from evvpr.inputs import InputSpec
     from evvpr.metrics.ssim import ms_ssim
     from sim.scenes import Manifest
 
@@ -43,7 +44,7 @@ def main() -> None:
     args = parser.parse_args()
     manifest = Manifest.load(args.world)
     files = [manifest.file(t["name"]) for t in manifest.traverses]
-    pairs = build_pairs(files, PairsConfig(target="edges", input_kind="event_tensor", dt_us=args.dt_us, bins=1))
+    pairs = build_pairs(files, PairsConfig(target="edges", input=InputSpec("event_tensor", args.dt_us, 1)))
     truth = pairs.targets.astype(np.float64)
     seen = pairs.inputs[:, 0] > 0  # pixels with at least one event in the window
     conditions = [manifest.traverses[i]["condition"] for i in pairs.file_index]
@@ -63,12 +64,11 @@ def main() -> None:
     if args.model is None:
         return
     model = load_reconstructor(args.model)
-    inputs = build_pairs(files, PairsConfig(target="edges", input_kind=model.input_kind, dt_us=model.dt_us,
-                                            bins=model.bins)).inputs
+    inputs = build_pairs(files, PairsConfig(target="edges", input=model.input)).inputs
     pred = model(inputs).astype(np.float64)
     near_truth = dilate(truth > 0, 1)
     far = pred * ~dilate(truth > 0, 2)
-    print(f"{args.model} (window t +- {model.dt_us} us): {np.sum(far) / np.sum(pred):.3f} of its edge mass lies "
+    print(f"{args.model} (window t +- {model.input.dt_us} us): {np.sum(far) / np.sum(pred):.3f} of its edge mass lies "
           f"further than 2 px from a true edge, {np.sum(pred * ~dilate(seen, 2)) / np.sum(pred):.3f} further "
           "than 2 px from an event")
     for label, images in (

@@ -1,5 +1,5 @@
 """Edge reconstructors on real imagery: events simulated from the real videos of
-``../shared/data/real/`` (``sim.simulator``, DAVIS346 pixel model), each edge image
+``../shared/data/real/`` (``sim.files``, DAVIS346 pixel model), each edge image
 scored with MS-SSIM against the Canny edges of the video frame at its time (the
 Brisbane-Event-VPR protocol: ground truth is Canny of the camera's frame, so
 ``canny-aps`` is the truth itself here and is not scored).
@@ -39,7 +39,7 @@ VIDEOS = {
 
 
 def simulate(name: str) -> Path:
-    from sim.simulator import simulate_file
+    from sim.files import simulate_file
 
     options = dict(VIDEOS[name])
     options["input_path"] = REAL / options["input_path"]
@@ -55,13 +55,13 @@ def simulate(name: str) -> Path:
 def score_video(h5: Path, models: list[str]) -> dict:
     from evvpr.edges import read_edges, reconstruct_recording
     from evvpr.edges.canny import canny_edges
-    from evvpr.edges.data import represent_window
     from evvpr.edges.registry import load_reconstructor
+    from evvpr.inputs import InputSpec
     from evvpr.io.h5 import H5Reader
     from evvpr.metrics.ssim import ms_ssim
 
     loaded = {m: load_reconstructor(m) for m in models}
-    dt = max(r.dt_us for r in loaded.values())
+    dt = max(r.input.dt_us for r in loaded.values())
     with H5Reader(h5) as reader:
         frames = reader.frames()
         info = reader.info()
@@ -70,9 +70,10 @@ def score_video(h5: Path, models: list[str]) -> dict:
         times = frames.t_us[keep]
         truth = np.stack([canny_edges(f) for f in frames.data[keep]]).astype(np.float64)
         bound, coverage = {}, {}
-        for window in sorted({r.dt_us for r in loaded.values()}):
-            seen = np.stack([represent_window(reader.window(int(t) - window, int(t) + window), int(t),
-                                              input_kind="event_tensor", dt_us=window, bins=1)[0] > 0 for t in times])
+        for window in sorted({r.input.dt_us for r in loaded.values()}):
+            counts = InputSpec("event_tensor", window, 1)  # events of either polarity per pixel
+            seen = np.stack([counts.represent(reader.window(int(t) - window, int(t) + window), int(t))[0] > 0
+                             for t in times])
             coverage[window] = float(seen.mean())
             bound[window] = float(np.mean(ms_ssim(truth * seen, truth, data_range=1.0, reduction="none")))
     row = {"frames": len(times), "t_us": times.tolist(), "edge_fraction": float(truth.mean()),
@@ -93,6 +94,8 @@ def main() -> None:
         parser.error(f"{REAL}: the real videos are not there")
     from run import machine  # this folder's run.py
 
+    from evvpr.io.atomic import atomic_output
+
     started = time.perf_counter()
     rows = {}
     for name in VIDEOS:
@@ -101,12 +104,14 @@ def main() -> None:
         print(f"{name}: {rows[name]['frames']} frames, r = 0 bound {bounds}; "
               + ", ".join(f"{m} {rows[name][m]:.3f}" for m in args.models), flush=True)
     relative = [os.path.relpath(m, ROOT) if os.path.exists(m) else m for m in args.models]
-    args.out.write_text(json.dumps({
+    text = json.dumps({
         "command": "uv run python experiments/train_evreconnet_c/real_video.py --models " + " ".join(relative),
         "videos": {k: {**v, **rows[k]} for k, v in VIDEOS.items()},
         "seconds": time.perf_counter() - started,
         "machine": machine(),
-    }, indent=2) + "\n")
+    }, indent=2) + "\n"
+    with atomic_output(args.out, overwrite=True) as tmp:
+        tmp.write_text(text)
     print(f"wrote {args.out}")
 
 

@@ -32,8 +32,9 @@ WORK = ROOT / "out" / "train_evreconnet_c"
 TRAIN_SEEDS, VAL_SEED, TEST_SEED = (1, 2, 3), 4, 5
 
 #: Departures from ``config.toml`` measured in the README (``--variant NAME``): section -> fields.
-#: All but the polarity variants were measured on the event image, the input before
-#: polarity images and tensors, and keep it.
+#: ``data`` changes the pairs' input with the training config's keys (``input_kind``,
+#: ``dt_us``, ``bins``; :func:`variant_config`). All but the polarity variants were
+#: measured on the event image, the input before polarity images and tensors, and keep it.
 _EVENT_IMAGE = {"input_kind": "event_image"}  # |ON - OFF| counts, standardised
 _POLARITY = {"input_kind": "polarity_image"}  # OFF and ON counts apart
 _POLARITY_TENSOR6 = {"input_kind": "polarity_tensor", "bins": 6}  # and 6 time bins: 12 channels (config.toml's)
@@ -112,11 +113,14 @@ def variant_config(path: Path, name: str):
     from dataclasses import replace
 
     from evvpr.edges.train import load_train_config
+    from evvpr.inputs import InputSpec
     from sim.scenes import Manifest
 
     config = load_train_config(path)
     change = VARIANTS[name]
-    pairs = replace(config.pairs, **change.get("data", {}))
+    data, spec = change.get("data", {}), config.pairs.input
+    pairs = replace(config.pairs, input=InputSpec.of(data.get("input_kind", spec.kind), data.get("dt_us", spec.dt_us),
+                                                     data.get("bins", spec.bins)))
     model = replace(config.model, **change.get("model", {}), in_channels=pairs.channels)
     extra = []  # further training worlds (other speeds, more seeds), their files in glob order as the config lists them
     worlds = [make_worlds(mean_speed_mps=speed, seeds=TRAIN_SEEDS) for speed in change.get("speeds", ())]
@@ -141,13 +145,10 @@ def score_world(folder: Path, model, flipped) -> dict:
 
 
 def machine() -> dict:
-    """benchmarks/common.py's machine description, with the load average."""
-    import importlib.util
+    """:func:`evvpr.provenance.machine` (with torch's version) and the load average."""
+    from evvpr.provenance import machine
 
-    spec = importlib.util.spec_from_file_location("evvpr_bench_common", ROOT / "benchmarks" / "common.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return {**module.machine(("torch",)), "load_average": [round(x, 2) for x in os.getloadavg()]}
+    return {**machine(("torch",)), "load_average": [round(x, 2) for x in os.getloadavg()]}
 
 
 def main() -> None:
@@ -170,6 +171,7 @@ def main() -> None:
     from evvpr.edges.checkpoint import export_checkpoint, read_checkpoint_config
     from evvpr.edges.registry import SHIPPED_WEIGHTS, load_reconstructor
     from evvpr.edges.train import train_edges
+    from evvpr.io.atomic import atomic_output
 
     torch.set_num_threads(1)  # the training config asks for one thread too
     started = time.perf_counter()
@@ -222,7 +224,8 @@ def main() -> None:
         "seconds": time.perf_counter() - started,
         "machine": machine(),
     }
-    (HERE / f"results{tag}.json").write_text(json.dumps(out, indent=2) + "\n")
+    with atomic_output(HERE / f"results{tag}.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {HERE / f'results{tag}.json'}")
 
 
