@@ -15,7 +15,7 @@ or time, so a graph is made for one image size, ``image_size``):
 network op                       NIR nodes
 ===============================  =================================================
 network input                    ``Input`` ``(C, H, W)``: the normalised bins
-                                 (:func:`~evvpr.snn.network.prepare_input`), each
+                                 (:func:`~evvpr.snn.presentation.prepare_input`), each
                                  held for ``steps_per_bin * dt`` s; the
                                  normalisation is not part of the graph
 :class:`Conv`                    ``Conv2d``: weight OIHW (HWIO transposed), bias,
@@ -171,7 +171,7 @@ class NIRExport:
         ``(height, width)`` of the network input the graph was made for.
     input_shape
         ``(C, H, W)`` of the graph's ``Input`` node (the padded size where a leading
-        :class:`~evvpr.snn.network.PadTo` was left to the caller, see :func:`to_nir`).
+        :class:`~evvpr.snn.ops.PadTo` was left to the caller, see :func:`to_nir`).
     """
 
     graph: Any
@@ -398,7 +398,7 @@ def to_nir(net, *, strict: bool = True, image_size: Sequence[int] = DEFAULT_IMAG
         (cannot be expressed) and :attr:`NIRExport.skipped` (could be, but read an op left
         out). Each op left out whose input is in the graph gets an ``Output`` node
         ``output.<buffer>``, so the graph ends where the network leaves NIR. One exception
-        to "reads the network input": a :class:`~evvpr.snn.network.PadTo` that pads the
+        to "reads the network input": a :class:`~evvpr.snn.ops.PadTo` that pads the
         network input (the U-Net's first op) is applied by the caller: the ``Input`` node
         then takes the padded image (:attr:`NIRExport.input_shape`), and a note says so.
     image_size
@@ -422,21 +422,23 @@ def to_nir(net, *, strict: bool = True, image_size: Sequence[int] = DEFAULT_IMAG
     import jax
     import jax.numpy as jnp
 
-    from evvpr.snn import network as nw
+    from evvpr.snn.network import Network, TensorShapeError, check_finite
+    from evvpr.snn.ops import Conv, Neurons, PadTo, Pool
+    from evvpr.snn.rate import activations
 
-    if not isinstance(net, nw.Network):
+    if not isinstance(net, Network):
         hint = " (convert a torch CNN first with converters.convert)" if _is_torch_module(net) else ""
         raise TypeError(f"to_nir takes an evvpr.snn.network.Network, found {type(net).__name__}{hint}")
     h, w = _image_size(image_size)
     nir = _import("nir", "NIR export")
     try:
-        nw.check_finite(net)
-    except nw.TensorShapeError as exc:
+        check_finite(net)
+    except TensorShapeError as exc:
         raise ExportError(exc.message) from None
     channels = _input_channels(net)
     x = jax.ShapeDtypeStruct((1, channels, h, w), jnp.float32)
     try:
-        structs = jax.eval_shape(lambda v: nw.activations(net, v), x)
+        structs = jax.eval_shape(lambda v: activations(net, v), x)
     except (TypeError, ValueError) as exc:
         raise ExportError(f"the network does not run on {h}x{w} images: {_first_line(exc)}") from None
     shapes = {name: (int(s.shape[3]), int(s.shape[1]), int(s.shape[2])) for name, s in structs.items()}
@@ -459,7 +461,7 @@ def to_nir(net, *, strict: bool = True, image_size: Sequence[int] = DEFAULT_IMAG
     # a PadTo of the network input, when it is the only reader of the input, becomes the caller's job
     folded = None
     input_shape = (channels, h, w)
-    pads = [op for op in program if isinstance(op, nw.PadTo) and op.src == "input" and op.name in unsupported]
+    pads = [op for op in program if isinstance(op, PadTo) and op.src == "input" and op.name in unsupported]
     if not strict and len(pads) == 1 and readers.get("input") == [pads[0].name]:
         folded = pads[0]
         input_shape = shapes[folded.name]
@@ -499,7 +501,7 @@ def to_nir(net, *, strict: bool = True, image_size: Sequence[int] = DEFAULT_IMAG
             skipped.append(op.name)
             continue
         src = node_of[inputs[0]]
-        if isinstance(op, nw.Conv):
+        if isinstance(op, Conv):
             wgt = np.asarray(net.params[op.name]["weight"], np.float32)
             bias = np.asarray(net.params[op.name]["bias"], np.float32)
             in_shape = shapes[op.src]
@@ -508,12 +510,12 @@ def to_nir(net, *, strict: bool = True, image_size: Sequence[int] = DEFAULT_IMAG
                               stride=tuple(op.stride), padding=tuple(op.padding), dilation=tuple(op.dilation),
                               groups=int(op.groups), bias=bias)
             node_of[op.name] = chain(src, (op.name, node))
-        elif isinstance(op, nw.Neurons):
+        elif isinstance(op, Neurons):
             shape = shapes[op.name]
             s = float(net.scales[op.name])
             node_of[op.name] = chain(src, (op.name, _neuron_node(nir, config.neuron, neuron_params, s, shape)),
                                      _synapse(nir, fresh, op.name, config.synapse_tau, s, shape))
-        elif isinstance(op, nw.Pool):
+        elif isinstance(op, Pool):
             k, stride, pad = (np.array(v, np.int64) for v in (op.kernel, op.stride, op.padding))
             if not pad.any():
                 node_of[op.name] = chain(src, (op.name, nir.AvgPool2d(kernel_size=k, stride=stride, padding=pad)))
@@ -582,13 +584,13 @@ def _image_size(image_size) -> tuple[int, int]:
 
 def _input_channels(net) -> int:
     """Channels of the network input: those of the first linear op that reads it (through pads and crops)."""
-    from evvpr.snn import network as nw
+    from evvpr.snn.ops import LINEAR, CropTo, PadTo
 
     ops = {op.name: op for op in net.program}
     for op in net.program:
-        if isinstance(op, nw.LINEAR):
+        if isinstance(op, LINEAR):
             src = op.src
-            while src in ops and isinstance(ops[src], (nw.PadTo, nw.CropTo)):
+            while src in ops and isinstance(ops[src], (PadTo, CropTo)):
                 src = ops[src].src
             if src == "input":
                 return int(net.params[op.name]["weight"].shape[2]) * int(op.groups)
@@ -597,13 +599,13 @@ def _input_channels(net) -> int:
 
 def _data_inputs(op) -> tuple[str, ...]:
     """Buffers whose values an op reads (a CropTo's ``like`` only lends its size)."""
-    from evvpr.snn.network import CropTo
+    from evvpr.snn.ops import CropTo
 
     return (op.src,) if isinstance(op, CropTo) else tuple(op.inputs)
 
 
 def _kind(op, config) -> str:
-    from evvpr.snn.network import Neurons, Pool
+    from evvpr.snn.ops import Neurons, Pool
 
     if isinstance(op, Pool):
         return f"Pool({op.mode})"
@@ -613,34 +615,34 @@ def _kind(op, config) -> str:
 
 
 def _unsupported_reason(op, net, shapes) -> str | None:
-    from evvpr.snn import network as nw
+    from evvpr.snn.ops import Concat, Conv, ConvTranspose, CropTo, Neurons, PadTo, Pool
 
-    if isinstance(op, nw.Conv):
+    if isinstance(op, Conv):
         if op.groups != 1:
             return (f"grouped convolution (groups={op.groups}): nir 1.0's Conv2d takes its input channels from "
                     "weight.shape[1] (C_in / groups), so NIR's type check rejects it")
         return None
-    if isinstance(op, nw.ConvTranspose):
+    if isinstance(op, ConvTranspose):
         return ("NIR 1.0 has no transposed-convolution node, and its Conv2d cannot dilate the input by the "
                 f"stride {tuple(op.stride)}")
-    if isinstance(op, nw.Neurons):
+    if isinstance(op, Neurons):
         if net.config.neuron in _SPIKING:
             return None
         return (f"rate neurons ({net.config.neuron}): NIR's neuron nodes spike and it has no rectifier "
                 "or rate-function node")
-    if isinstance(op, nw.Pool):
+    if isinstance(op, Pool):
         if op.mode == "avg":
             return None
         return ("NIR has no max-pooling node, only SumPool2d and AvgPool2d (ConvertConfig(pool='avg') converts "
                 "max pooling to average pooling)")
-    if isinstance(op, nw.Concat):
+    if isinstance(op, Concat):
         return "NIR has no concatenation node (edges into one node are summed, not stacked along channels)"
-    if isinstance(op, (nw.PadTo, nw.CropTo)):
+    if isinstance(op, (PadTo, CropTo)):
         before, after = shapes[op.src], shapes[op.name]
         if before == after:
             return None
         sizes = f"from {before[1]}x{before[2]} to {after[1]}x{after[2]}"
-        if isinstance(op, nw.PadTo):
+        if isinstance(op, PadTo):
             return (f"zero padding at the bottom and right {sizes}: NIR has no pad node and its Conv2d pads "
                     "symmetrically")
         return f"cropping {sizes}: NIR has no crop or slice node"
@@ -678,7 +680,7 @@ def _synapse(nir, fresh, name: str, tau: float, s: float, shape):
 
 
 def _model_notes(config, params, done, program) -> list[str]:
-    from evvpr.snn.network import Neurons
+    from evvpr.snn.ops import Neurons
 
     if not any(isinstance(op, Neurons) and op.name in done for op in program):
         return []

@@ -60,7 +60,7 @@ def data_scales(net, sample, *, percentile: float = 99.9, max_rate: float = 100.
     dict
         ``{"input": s, <neuron op>: s, ...}``; the input's percentile is of ``|x| > 0``.
     """
-    from evvpr.snn.network import activations
+    from evvpr.snn.rate import activations
 
     if not 0 < percentile <= 100:
         raise ValueError(f"percentile must be in (0, 100], found {percentile!r}")
@@ -85,7 +85,7 @@ def normalize(net, sample, *, percentile: float = 99.9, max_rate: float = 100.0)
 
 def bins_as_images(net, tensor) -> jnp.ndarray:
     """Event tensors ``(N, T C, H, W)`` as the network sees them, one image per bin: ``(T N, C, H, W)``."""
-    from evvpr.snn.network import prepare_input
+    from evvpr.snn.presentation import prepare_input
 
     x = prepare_input(net, tensor)  # (T, N, H, W, C)
     return jnp.transpose(x.reshape(-1, *x.shape[2:]), (0, 3, 1, 2))

@@ -7,18 +7,18 @@
 ==================================  ==================================================
 torch layer                         network ops
 ==================================  ==================================================
-``Conv2d``                          :class:`~evvpr.snn.network.Conv`, weights exact
+``Conv2d``                          :class:`~evvpr.snn.ops.Conv`, weights exact
                                     (OIHW to HWIO); zero padding only
-``ConvTranspose2d``                 :class:`~evvpr.snn.network.ConvTranspose`: the
+``ConvTranspose2d``                 :class:`~evvpr.snn.ops.ConvTranspose`: the
                                     equivalent forward convolution (kernel flipped,
                                     in/out swapped per group, input dilated by the
                                     stride), exact
-``ReLU``                            :class:`~evvpr.snn.network.Neurons` of the chosen
+``ReLU``                            :class:`~evvpr.snn.ops.Neurons` of the chosen
                                     model (``ConvertConfig.neuron``)
-``MaxPool2d``                       :class:`~evvpr.snn.network.Pool`, ``"max"`` over
+``MaxPool2d``                       :class:`~evvpr.snn.ops.Pool`, ``"max"`` over
                                     the synapse-filtered rates, or ``"avg"``
                                     (``ConvertConfig.pool``)
-``AvgPool2d``                       :class:`~evvpr.snn.network.Pool` ``"avg"``
+``AvgPool2d``                       :class:`~evvpr.snn.ops.Pool` ``"avg"``
 ``Dropout*``, ``Identity``          removed
 ``Sequential``                      its children in order
 ``EdgeUNet``                        the U-Net of :mod:`evvpr.edges.unet`: padding to
@@ -186,7 +186,7 @@ def _padding_mode(module, path: str) -> None:
 
 
 def _convert_conv2d(b: Builder, m, path: str, src: str) -> str:
-    from evvpr.snn.network import Conv
+    from evvpr.snn.ops import Conv
 
     _padding_mode(m, path)
     k, d, s = _pair(m.kernel_size, "kernel_size", path), _pair(m.dilation, "dilation", path), _pair(m.stride, "stride", path)
@@ -206,7 +206,7 @@ def _convert_conv2d(b: Builder, m, path: str, src: str) -> str:
 
 
 def _convert_conv_transpose2d(b: Builder, m, path: str, src: str) -> str:
-    from evvpr.snn.network import ConvTranspose
+    from evvpr.snn.ops import ConvTranspose
 
     _padding_mode(m, path)
     op = ConvTranspose(
@@ -219,7 +219,7 @@ def _convert_conv_transpose2d(b: Builder, m, path: str, src: str) -> str:
 
 
 def _convert_relu(b: Builder, m, path: str, src: str) -> str:
-    from evvpr.snn.network import Neurons
+    from evvpr.snn.ops import Neurons
 
     return b.add(Neurons(b.name(path), src))
 
@@ -234,7 +234,7 @@ def _pool_geometry(m, path: str):
 
 
 def _convert_maxpool2d(b: Builder, m, path: str, src: str) -> str:
-    from evvpr.snn.network import Pool
+    from evvpr.snn.ops import Pool
 
     if _pair(m.dilation, "dilation", path) != (1, 1) or m.return_indices:
         raise ConversionError(f"layer {path!r}: only MaxPool2d without dilation and indices converts")
@@ -245,7 +245,7 @@ def _convert_maxpool2d(b: Builder, m, path: str, src: str) -> str:
 
 
 def _convert_avgpool2d(b: Builder, m, path: str, src: str) -> str:
-    from evvpr.snn.network import Pool
+    from evvpr.snn.ops import Pool
 
     k, s, p = _pool_geometry(m, path)
     if m.divisor_override is not None or (p != (0, 0) and not m.count_include_pad):
@@ -274,7 +274,7 @@ def _same_forward(module, cls, path: str) -> None:
 
 def _convert_unet(b: Builder, m, path: str, src: str) -> str:
     from evvpr.edges.unet import DecoderBlock, EdgeUNet, EncoderBlock
-    from evvpr.snn.network import Concat, CropTo, PadTo
+    from evvpr.snn.ops import Concat, CropTo, PadTo
 
     _same_forward(m, EdgeUNet, path)
     pre = f"{path}." if path else ""

@@ -326,7 +326,7 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
 
     A CNN (``evreconnet-c``) is counted from one forward pass (:func:`evvpr.energy.count_torch`,
     one timestep); a spiking network (``evreconnet-s``) is simulated with spike counting
-    (:func:`evvpr.snn.network.simulate`) and costed from its measured activity.
+    (:func:`evvpr.snn.simulation.simulate`) and costed from its measured activity.
 
     Parameters
     ----------
@@ -394,7 +394,8 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
             if spiking:
                 import jax
 
-                from evvpr.snn.network import firing_rates, layer_counts, simulate
+                from evvpr.snn.counts import firing_rates, layer_counts
+                from evvpr.snn.simulation import simulate
 
                 sim = simulate(recon.net, batch, key=jax.random.key(recon.seed), count=True)
                 rows = layer_counts(recon.net, batch.shape[-2:], counts=sim.counts, steps=sim.steps)

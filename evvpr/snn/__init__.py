@@ -4,6 +4,11 @@
 :data:`SpikingRectifiedLinear`, :data:`LIFRate`, :data:`LIF`), :mod:`evvpr.snn.synapses`
 the :data:`Lowpass` synapse and :mod:`evvpr.snn.run` the ``lax.scan`` loop that presents
 input bins and reads the output through a synapse.
+
+A converted network: its ops (:mod:`evvpr.snn.ops`), the :class:`~evvpr.snn.network.Network`
+that holds them with their weights and config (:mod:`evvpr.snn.network`), its rate pass
+(:mod:`evvpr.snn.rate`), the normalised input bins (:mod:`evvpr.snn.presentation`), its
+simulation in time (:mod:`evvpr.snn.simulation`) and its energy counts (:mod:`evvpr.snn.counts`).
 """
 
 from evvpr.snn.neurons import (

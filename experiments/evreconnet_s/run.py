@@ -115,7 +115,8 @@ def spikes(net, frames):
     per layer (Hz), their mean and the steps simulated."""
     import jax
 
-    from evvpr.snn.network import firing_rates, layer_counts, simulate
+    from evvpr.snn.counts import firing_rates, layer_counts
+    from evvpr.snn.simulation import simulate
 
     sim = simulate(net, frames, key=jax.random.key(0), count=True)
     rates = firing_rates(net, sim.counts, sim.steps)
@@ -165,8 +166,9 @@ def main() -> None:
     from evvpr import energy
     from evvpr.edges.data import PairsConfig, build_pairs
     from evvpr.edges.train import evaluate_pairs
-    from evvpr.snn.network import rate_forward, simulate
+    from evvpr.snn.rate import rate_forward
     from evvpr.snn.run import Readout
+    from evvpr.snn.simulation import simulate
     from evvpr.snn.train import FitConfig, evaluate, fit, save_network
 
     roots = [(base / p).resolve() for p in cfg["worlds"]]
@@ -247,7 +249,7 @@ def main() -> None:
     h, w = test.inputs.shape[-2:]
     r0, c0 = (h - ch) // 2, (w - cw) // 2
     frame = test.inputs[:1, :, r0:r0 + ch, c0:c0 + cw]
-    from evvpr.snn.network import input_stats, prepare_input
+    from evvpr.snn.presentation import input_stats, prepare_input
 
     stats = input_stats(best, test.inputs[:1])  # standardised as the whole frame
     xp = prepare_input(best, frame, stats=stats)

@@ -11,7 +11,7 @@ from converters import CONVERTERS, ConversionError, ConvertConfig, convert
 from converters.normalize import data_scales, scale_firing_rates
 from evvpr.edges.unet import EdgeUNet, UNetConfig, build_unet
 from evvpr.errors import RegistryError
-from evvpr.snn.network import rate_forward
+from evvpr.snn.rate import rate_forward
 
 
 def _torch(model, x):

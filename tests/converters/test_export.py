@@ -18,7 +18,7 @@ from evvpr.edges.checkpoint import load_checkpoint, save_checkpoint
 from evvpr.edges.registry import SHIPPED_WEIGHTS
 from evvpr.edges.unet import UNetConfig, build_unet
 from evvpr.errors import DestinationExistsError
-from evvpr.snn.network import activations, rate_forward
+from evvpr.snn.rate import activations, rate_forward
 
 nir = pytest.importorskip("nir")
 onnx = pytest.importorskip("onnx")

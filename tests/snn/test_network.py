@@ -15,17 +15,13 @@ from torch import nn
 from converters import ConvertConfig, convert
 from evvpr import energy
 from evvpr.edges.unet import UNetConfig, build_unet
-from evvpr.snn.network import (
-    TensorShapeError,
-    _spiking_rate_grad,
-    init_state,
-    layer_counts,
-    prepare_input,
-    rate_forward,
-    simulate,
-)
+from evvpr.snn.counts import layer_counts
+from evvpr.snn.network import TensorShapeError
 from evvpr.snn.neurons import RectifiedLinear, RectifiedLinearParams, SpikingRectifiedLinear
+from evvpr.snn.presentation import prepare_input
+from evvpr.snn.rate import rate_forward
 from evvpr.snn.run import Readout
+from evvpr.snn.simulation import _spiking_rate_grad, init_state, simulate
 
 
 def _tensor(shape, seed=0):
@@ -260,8 +256,8 @@ def test_unrolled_time_loop_equals_the_scan(small_net):
 def test_held_first_layer_equals_evaluating_every_step(small_net, presentation):
     # simulate computes the ops that read the input through no neurons once per bin (once per
     # presentation when static); the cell fed the raw input recomputes them at every step
-    from evvpr.snn.network import _held_ops, make_cell
     from evvpr.snn.run import run
+    from evvpr.snn.simulation import _held_ops, make_cell
 
     net = small_net.with_config(presentation=presentation)
     assert [op.name for op in _held_ops(net.program)] == ["pad", "encoder.0.conv"]
