@@ -2,10 +2,11 @@
 
 :func:`convert` and :class:`ConvertConfig` (:mod:`converters.torch_to_jax`), the
 converter registry :data:`CONVERTERS` (:mod:`converters.registry`), firing-rate
-scaling (:mod:`converters.normalize`) and export of the CNN to ONNX and of the
-spiking network to NIR (:func:`to_onnx`, :func:`to_nir`, :func:`write_nir`,
-:mod:`converters.export`). Importing this package imports torch only when a
-conversion or an ONNX export runs.
+scaling (:mod:`converters.normalize`) and export of the CNN to ONNX
+(:func:`to_onnx`, :mod:`converters.onnx_export`) and of the spiking network to NIR
+(:func:`to_nir`, :func:`write_nir`, :mod:`converters.nir_export`), dispatched by
+:func:`export_model` (:mod:`converters.export`). Importing this package imports torch
+only when a conversion or an ONNX export runs.
 """
 
 from converters.registry import CONVERTERS, ConversionError, LayerConverter, TypeRegistry
@@ -32,14 +33,14 @@ _LAZY = {
     "ConvertConfig": "converters.torch_to_jax",
     "convert": "converters.torch_to_jax",
     "convert_checkpoint": "converters.torch_to_jax",
-    "ExportError": "converters.export",
-    "NIRExport": "converters.export",
-    "NIRUnsupportedError": "converters.export",
-    "Unsupported": "converters.export",
+    "ExportError": "converters.export_common",
+    "NIRExport": "converters.nir_export",
+    "NIRUnsupportedError": "converters.nir_export",
+    "Unsupported": "converters.nir_export",
     "export_model": "converters.export",
-    "to_nir": "converters.export",
-    "to_onnx": "converters.export",
-    "write_nir": "converters.export",
+    "to_nir": "converters.nir_export",
+    "to_onnx": "converters.onnx_export",
+    "write_nir": "converters.nir_export",
 }
 
 

@@ -283,7 +283,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from converters.export import DEFAULT_IMAGE_SIZE, FORMATS, ExportError, export_model
+    from converters.export import FORMATS, export_model
+    from converters.export_common import DEFAULT_IMAGE_SIZE, ExportError
 
     fmt = args.format
     if fmt is None:

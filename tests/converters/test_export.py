@@ -12,7 +12,9 @@ import torch
 from torch import nn
 
 from converters import ConvertConfig, convert
-from converters.export import ExportError, NIRUnsupportedError, to_nir, to_onnx, write_nir
+from converters.export_common import ExportError
+from converters.nir_export import NIRUnsupportedError, to_nir, write_nir
+from converters.onnx_export import to_onnx
 from evvpr import cli
 from evvpr.edges.checkpoint import load_checkpoint, save_checkpoint
 from evvpr.edges.registry import SHIPPED_WEIGHTS
