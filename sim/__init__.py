@@ -5,6 +5,7 @@ shot noise, hot pixels, refractory period; ESIM's interpolated crossing times) i
 written out in :mod:`sim.pixel`.
 """
 
+from sim.files import SimSummary, simulate_file, simulate_to_h5
 from sim.frames import (
     ArrayFrames,
     FrameSource,
@@ -18,15 +19,7 @@ from sim.frames import (
     to_uint8,
 )
 from sim.pixel import PRESETS, PixelConfig, inverse_lin_log, lin_log, preset
-from sim.simulator import (
-    EventSimulator,
-    SimSummary,
-    Windows,
-    simulate,
-    simulate_file,
-    simulate_to_h5,
-    simulate_windows,
-)
+from sim.simulator import EventSimulator, Windows, simulate, simulate_windows
 
 __all__ = [
     "PixelConfig", "PRESETS", "preset", "lin_log", "inverse_lin_log",
