@@ -148,9 +148,9 @@ def test_a_checkpoint_path_loads_as_a_reconstructor(saved):
 
 
 def test_shipped_evreconnet_c_loads_by_name():
-    from evvpr.edges.registry import SHIPPED_WEIGHTS
-
     import numpy as np
+
+    from evvpr.edges.registry import SHIPPED_WEIGHTS
 
     assert checkpoint_paths(SHIPPED_WEIGHTS)[0].stat().st_size < 4 * 2**20  # "a few MB" at most
     recon = load_reconstructor("evreconnet-c")

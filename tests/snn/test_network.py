@@ -15,6 +15,7 @@ from torch import nn
 from converters import ConvertConfig, convert
 from evvpr import energy
 from evvpr.edges.unet import UNetConfig, build_unet
+from evvpr.inputs import InputSpec
 from evvpr.snn.counts import layer_counts
 from evvpr.snn.network import TensorShapeError
 from evvpr.snn.neurons import RectifiedLinear, RectifiedLinearParams, SpikingRectifiedLinear
@@ -116,13 +117,14 @@ def test_a_polarity_network_is_presented_off_and_on_and_ends_with_the_polarity_i
     with torch.no_grad():
         expected = cnn(torch.from_numpy(image[None])).numpy()
     np.testing.assert_allclose(np.asarray(res.outputs[-1]), expected, atol=1e-5)
-    assert SNNReconstructor(net, dt_us=dt).input_kind == "polarity_tensor"
+    assert SNNReconstructor(net, input=InputSpec("polarity_tensor", dt, 3)).input.channels == 6
+    with pytest.raises(ValueError, match="takes the polarity_tensor in 3 bin"):
+        SNNReconstructor(net, input=InputSpec("event_tensor", dt, 6))  # 6 channels, but not 2 per bin
     with pytest.raises(TensorShapeError, match="T = 3 bins x 2 channels, found 3"):
         simulate(net, tensor.sum(axis=1)[None])
 
 
 def test_static_presentation_shows_the_cnn_input_of_a_stacked_tensor_in_every_bin():
-    from evvpr.edges.data import represent_window
     from evvpr.events import SensorSize
     from evvpr.snn.reconstruct import SNNReconstructor
 
@@ -133,7 +135,7 @@ def test_static_presentation_shows_the_cnn_input_of_a_stacked_tensor_in_every_bi
                                      synapse_tau=0.0, readout=Readout(0.0, "last")))
     assert (net.in_channels, net.tensor_channels) == (6, 6)
     events = make_events(4000, SensorSize(12, 10), rate_hz=2e5, seed=5)
-    image = represent_window(events, 10_000, input_kind="polarity_tensor", dt_us=9_000, bins=3)  # (6, H, W)
+    image = InputSpec("polarity_tensor", 9_000, 3).represent(events, 10_000)  # (6, H, W)
     x = np.asarray(prepare_input(net, image[None]))  # (T, N, H, W, C): the same image in each of the 4 bins
     assert x.shape == (4, 1, 12, 10, 6)
     for i in range(4):
@@ -146,11 +148,11 @@ def test_static_presentation_shows_the_cnn_input_of_a_stacked_tensor_in_every_bi
     standardised = np.asarray(prepare_input(net.with_config(input_norm="standardize"), image[None]))[0, 0]
     np.testing.assert_allclose(np.transpose(standardised, (2, 0, 1)), (image - image.mean()) / image.std(),
                                atol=1e-5)
-    recon = SNNReconstructor(net, dt_us=9_000, bins=3, input_kind="polarity_tensor")
-    assert (recon.input_kind, recon.bins) == ("polarity_tensor", 3)
+    recon = SNNReconstructor(net, input=InputSpec("polarity_tensor", 9_000, 3))
+    assert recon.input.channels == net.in_channels == 6
     assert recon(image[None]).shape == (1, 12, 10)
-    with pytest.raises(ValueError, match="give its input_kind and bins"):
-        SNNReconstructor(net, dt_us=9_000)
+    with pytest.raises(ValueError, match="takes its CNN's input of 6 channel"):
+        SNNReconstructor(net, input=InputSpec("polarity_tensor", 9_000, 4))
     with pytest.raises(TensorShapeError, match="its CNN's input of 6 channel"):
         prepare_input(net, np.concatenate([image, image])[None])
 
@@ -210,7 +212,7 @@ def test_bad_input(small_net):
 def test_load_reconstructor_routes_snn_checkpoints_by_path():
     from evvpr.edges.registry import SHIPPED_WEIGHTS, load_reconstructor
     from evvpr.snn.reconstruct import SNNReconstructor
-    from evvpr.snn.train import SNN_FORMAT
+    from evvpr.snn.checkpoint import SNN_FORMAT
 
     path = SHIPPED_WEIGHTS.with_name("evreconnet_s")
     assert SNN_FORMAT == "evvpr-snn-checkpoint"  # the name evvpr.edges.registry routes on

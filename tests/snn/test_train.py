@@ -13,14 +13,14 @@ from safetensors.numpy import load_file, save_file
 from torch import nn
 
 from converters import ConvertConfig, convert
-from evvpr.edges.checkpoint import CheckpointError, save_checkpoint
+from evvpr.checkpoint import CheckpointError, file_sha256
+from evvpr.edges.checkpoint import save_checkpoint
 from evvpr.edges.registry import RECONSTRUCTORS
 from evvpr.edges.unet import UNetConfig, build_unet
-from evvpr.snn.network import TensorShapeError
-from evvpr.snn.rate import rate_forward
-from evvpr.edges.checkpoint import file_sha256
 from evvpr.inputs import InputSpec
 from evvpr.snn.checkpoint import load_network, save_network
+from evvpr.snn.network import TensorShapeError
+from evvpr.snn.rate import rate_forward
 from evvpr.snn.train import FitConfig, fit
 
 
