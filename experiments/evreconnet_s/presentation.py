@@ -25,7 +25,7 @@ import tomllib
 from pathlib import Path
 
 
-from run import HERE, ROOT, input_kinds, input_norm, places, recordings, world  # the experiment's helpers
+from run import HERE, ROOT, input_norm, input_specs, places, recordings, world  # the experiment's helpers
 
 #: (presentation, bin duration s, steps per bin): the grid, the shipped setting among it.
 GRID = (
@@ -49,6 +49,7 @@ def main() -> None:
     from evvpr.edges.checkpoint import load_checkpoint
     from evvpr.edges.data import PairsConfig, build_pairs
     from evvpr.edges.train import evaluate_pairs
+    from evvpr.io.atomic import atomic_output
     from evvpr.snn.run import Readout
     from evvpr.snn.train import evaluate
 
@@ -63,23 +64,22 @@ def main() -> None:
     cnn_path = args.cnn.resolve() if args.cnn else (HERE / cfg["cnn"]).resolve()
     checkpoint = load_checkpoint(cnn_path)
     cnn, cnn_info = checkpoint.model.eval(), {"input": checkpoint.config.get("input", {})}
-    image_kind = cnn_info["input"].get("kind", "event_image")
+    image_kind = input_specs(cnn_info, "static", d["bins"], d["dt_us"])[0].kind
     grid = [row for row in GRID if row[0] == "static" or image_kind in ("event_image", "polarity_image")]
     pairs, sets = {}, {}
 
-    def pairs_of(files, kind, bins):
-        if (files[0], kind, bins) not in pairs:
-            pairs[files[0], kind, bins] = build_pairs(files, PairsConfig(target="edges", input_kind=kind,
-                                                                         dt_us=d["dt_us"], bins=bins))
-        return pairs[files[0], kind, bins]
+    def pairs_of(files, spec):
+        if (files[0], spec) not in pairs:
+            pairs[files[0], spec] = build_pairs(files, PairsConfig(target="edges", input=spec))
+        return pairs[files[0], spec]
 
     # 3 and 2 places per traverse keep the grid of presentations (presentation.json) affordable
     for name, seed, per in (("validation", d["val_seed"], 3), ("held_out", d["test_seed"], 2)):
         files = recordings(world(seed, roots))
-        images = pairs_of(files, *input_kinds(cnn_info, "static", d["bins"])[0])
+        images = pairs_of(files, input_specs(cnn_info, "static", d["bins"], d["dt_us"])[0])
         sets[name] = (files, places(images, per))
     torch.set_num_threads(1)
-    image_pairs = {name: pairs_of(files, *input_kinds(cnn_info, "static", d["bins"])[0]).subset(pick)
+    image_pairs = {name: pairs_of(files, input_specs(cnn_info, "static", d["bins"], d["dt_us"])[0]).subset(pick)
                    for name, (files, pick) in sets.items()}
     rows = [{"model": "evreconnet-c", **{name: evaluate_pairs(cnn, img, batch_size=2)["score"]
                                          for name, img in image_pairs.items()}}]
@@ -92,7 +92,7 @@ def main() -> None:
         row = {"presentation": presentation, "bin_s": bin_s, "steps_per_bin": k, "dt_s": bin_s / k,
                "steps": k * d["bins"]}
         for name, (files, pick) in sets.items():
-            tensors = pairs_of(files, *input_kinds(cnn_info, presentation, d["bins"])[1]).subset(pick)
+            tensors = pairs_of(files, input_specs(cnn_info, presentation, d["bins"], d["dt_us"])[1]).subset(pick)
             for mode in ("spiking", "rate"):
                 row[f"{name}_{mode}"] = evaluate(net, tensors.inputs, tensors.targets, mode=mode,
                                                  key=jax.random.key(0))["score"]
@@ -106,7 +106,8 @@ def main() -> None:
         "seconds": time.perf_counter() - started,
         "cnn": str(cnn_path.relative_to(ROOT)) if cnn_path.is_relative_to(ROOT) else str(cnn_path),
     }
-    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    with atomic_output(args.out, overwrite=True) as tmp:
+        tmp.write_text(json.dumps(results, indent=2) + "\n")
 
 
 if __name__ == "__main__":

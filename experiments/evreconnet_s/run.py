@@ -34,11 +34,9 @@ import argparse
 import csv
 import json
 import os
-import platform
 import time
 import tomllib
 from dataclasses import replace
-from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
@@ -77,32 +75,31 @@ def load_cnn(path: Path, train_files: list[Path], work: Path):
                             "best_epoch": training.get("best_epoch"), "input": ckpt.config.get("input", {})}
     from evvpr.edges.data import PairsConfig
     from evvpr.edges.train import TrainConfig, train_edges
-    from evvpr.edges.unet import UNetConfig
 
     print("no evreconnet-c checkpoint: training a small CNN here", flush=True)
     cfg = TrainConfig(train_files=tuple(map(str, train_files)), out_dir=str(work / "cnn"),
-                      model=UNetConfig(), pairs=PairsConfig(target="edges"), epochs=8, steps_per_epoch=20,
-                      threads=None)
+                      pairs=PairsConfig(target="edges"), epochs=8, steps_per_epoch=20, threads=None)
     result = train_edges(cfg, progress=False)
     return result.model, {"source": "trained here (no shipped checkpoint)", "trained_here": True,
                           "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch,
-                          "input": {"kind": cfg.pairs.input_kind, "bins": cfg.pairs.bins, "dt_us": cfg.pairs.dt_us}}
+                          "input": cfg.pairs.input.to_dict()}
 
 
-def input_kinds(cnn_info: dict, presentation: str, bins: int) -> tuple[tuple[str, int], tuple[str, int]]:
-    """The CNN's input and the SNN's, each ``(kind, bins)``: under the ``"static"``
-    presentation both are the CNN's own input; otherwise the CNN takes one image of
-    the window (the event or polarity image) and the SNN the tensor of ``bins`` bins
-    that sums to it."""
-    own = cnn_info.get("input", {})
-    image = (own.get("kind", "event_image"), int(own.get("bins", bins)))
+def input_specs(cnn_info: dict, presentation: str, bins: int, dt_us: int):
+    """The CNN's input and the SNN's (:class:`~evvpr.inputs.InputSpec`), both of the
+    window ``t +- dt_us``: under the ``"static"`` presentation both are the CNN's own
+    input (``cnn_info["input"]``); otherwise the CNN takes one image of the window
+    (the event or polarity image) and the SNN the tensor of ``bins`` bins that sums to it."""
+    from evvpr.inputs import InputSpec
+
+    image = InputSpec.from_dict(cnn_info["input"]).replace(dt_us=dt_us)
     if presentation == "static":
         return image, image
     tensors = {"event_image": "event_tensor", "polarity_image": "polarity_tensor"}
-    if image[0] not in tensors:
+    if image.kind not in tensors:
         raise ValueError(f"presentation {presentation!r} shows the bins of one window image, but the CNN takes "
-                         f"{image[0]} ({image[1]} bins): use presentation = 'static'")
-    return image, (tensors[image[0]], bins)
+                         f"the {image}: use presentation = 'static'")
+    return image, InputSpec(tensors[image.kind], dt_us, bins)
 
 
 def input_norm(presentation: str) -> str:
@@ -166,10 +163,13 @@ def main() -> None:
     from evvpr import energy
     from evvpr.edges.data import PairsConfig, build_pairs
     from evvpr.edges.train import evaluate_pairs
+    from evvpr.io.atomic import atomic_output
+    from evvpr.provenance import machine
+    from evvpr.snn.checkpoint import save_network
     from evvpr.snn.rate import rate_forward
     from evvpr.snn.run import Readout
     from evvpr.snn.simulation import simulate
-    from evvpr.snn.train import FitConfig, evaluate, fit, save_network
+    from evvpr.snn.train import FitConfig, evaluate, fit
 
     roots = [(base / p).resolve() for p in cfg["worlds"]]
     work = (base / cfg["work"]).resolve()
@@ -183,15 +183,14 @@ def main() -> None:
     t0 = time.perf_counter()
     cnn, cnn_info = load_cnn((base / cfg["cnn"]).resolve(), train_files, work)
     cnn.eval()
-    (image_kind, image_bins), (tensor_kind, tensor_bins) = input_kinds(cnn_info, c.get("presentation", "bins"),
-                                                                       d["bins"])
-    tensor_cfg = PairsConfig(target="edges", input_kind=tensor_kind, dt_us=d["dt_us"], bins=tensor_bins)
+    image_input, tensor_input = input_specs(cnn_info, c.get("presentation", "bins"), d["bins"], d["dt_us"])
+    tensor_cfg = PairsConfig(target="edges", input=tensor_input)
     train = build_pairs(train_files, tensor_cfg)
     test_all = build_pairs(test_files, tensor_cfg)
     pick = places(test_all, d["test_places"])
     test = test_all.subset(pick)
     val = build_pairs(recordings(world(d["val_seed"], roots)), tensor_cfg) if "val_seed" in d else None
-    test_img = build_pairs(test_files, replace(tensor_cfg, input_kind=image_kind, bins=image_bins)).subset(pick)
+    test_img = build_pairs(test_files, replace(tensor_cfg, input=image_input)).subset(pick)
     assert np.array_equal(test.t_us, test_img.t_us)
     timings["data_s"] = time.perf_counter() - t0
     print(f"{len(train)} training pairs, {len(test)} held-out pairs", flush=True)
@@ -210,7 +209,7 @@ def main() -> None:
     # ----------------------------------------------------------------- scores
     t0 = time.perf_counter()
     c_scores = evaluate_pairs(cnn, test_img, batch_size=2)
-    c_key = f"evreconnet-c ({image_kind.replace('_', ' ')})"
+    c_key = f"evreconnet-c ({image_input.kind.replace('_', ' ')})"
     results_ms = {c_key: c_scores}
     s0 = evaluate(net0, test.inputs, test.targets)
     results_ms["evreconnet-s converted, not retrained"] = s0
@@ -269,7 +268,7 @@ def main() -> None:
                           "rms_logit_error": rms, "relative_rms_error": rms / scale,
                           "mean_abs_probability_error": pdiff})
             print(f"curve k={k} max_rate={max_rate}: rms {rms:.4f} (relative {rms / scale:.3f})", flush=True)
-    with open(HERE / f"curve{args.tag}.csv", "w", newline="") as f:
+    with atomic_output(HERE / f"curve{args.tag}.csv", overwrite=True) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(curve[0]))
         writer.writeheader()
         writer.writerows(curve)
@@ -298,7 +297,7 @@ def main() -> None:
     # ------------------------------------------------------------------- save
     checkpoint_doc = {
         "name": "evreconnet-s",
-        "input": {"kind": tensor_kind, "dt_us": d["dt_us"], "bins": tensor_bins},
+        "input": tensor_input.to_dict(),
         "source": cnn_info,
         "conversion": convert_cfg.to_dict(),
         "training": {**trained[best_mode]["config"], "history": trained[best_mode]["history"],
@@ -346,10 +345,10 @@ def main() -> None:
         "mean_firing_rate_hz": mean_rate,
         "energy_frames": nf,
         "timings_s": {**timings, "total_s": time.perf_counter() - started},
-        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
-                    "jax": version("jax"), "torch": version("torch"), "load_average": os.getloadavg()},
+        "machine": {**machine(("jax", "torch")), "load_average": os.getloadavg()},
     }
-    (HERE / f"results{args.tag}.json").write_text(json.dumps(results, indent=2) + "\n")
+    with atomic_output(HERE / f"results{args.tag}.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(results, indent=2) + "\n")
     print(json.dumps({"table_v": table_v, "targets": results["targets"], "best_mode": best_mode,
                       "table_vi": table_vi, "total_s": results["timings_s"]["total_s"]}, indent=1))
 
