@@ -2,7 +2,9 @@
 
 Every reader registers itself in :data:`FORMATS`; :func:`open_source` opens any of
 them and :func:`read` loads one whole. Readers import their decoding libraries only
-when a file is opened.
+when a file is opened. :mod:`evvpr.io.convert` converts any of them to the native
+HDF5 layout (:func:`~evvpr.io.convert.convert`, ``evvpr convert``) and summarises
+them; :mod:`evvpr.io.manifest` reads the index of a synthetic world.
 """
 
 # Importing a reader module registers its formats, in this order of sniffing.

@@ -37,13 +37,14 @@ import os
 import platform
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from evvpr.io.atomic import atomic_output
 from evvpr.errors import DestinationExistsError
+from evvpr.io.atomic import atomic_output
+from evvpr.io.manifest import Manifest
 from sim.scenes.camera import DAVIS346, ApsConfig
 from sim.scenes.conditions import BRISBANE_TRAVERSES, get_condition
 from sim.scenes.route import Layout, Route, StreetSpec, make_layout, make_route
@@ -182,58 +183,6 @@ def drive_settings(spec: WorldSpec) -> DriveSettings:
         render_hz=spec.render_hz, gps_hz=spec.gps_hz, gps_sigma_m=spec.gps_sigma_m, gps_bias_m=spec.gps_bias_m,
         pixel=spec.pixel, aps=ApsConfig(motion_blur=spec.motion_blur), window_after_us=spec.after_us,
     )
-
-
-@dataclass(frozen=True)
-class Manifest:
-    """What :func:`synth` wrote (the content of ``manifest.json``).
-
-    Attributes
-    ----------
-    path
-        The manifest file.
-    data
-        The parsed JSON: ``seed``, ``size``, ``spec``, ``route``, ``conditions``,
-        ``traverses`` (list of per-traverse summaries with ``file``, ``edges_file``,
-        ``sample_t_us``, ``sample_s_m``, counts), ``sensor``, ``runtime_s``.
-    """
-
-    path: Path
-    data: dict = field(repr=False)
-
-    @property
-    def folder(self) -> Path:
-        return self.path.parent
-
-    @property
-    def traverses(self) -> list[dict]:
-        return self.data["traverses"]
-
-    def traverse(self, name: str) -> dict:
-        for t in self.traverses:
-            if t["name"] == name:
-                return t
-        raise KeyError(f"no traverse {name!r} in {self.path}; available: {', '.join(self.names)}")
-
-    @property
-    def names(self) -> list[str]:
-        return [t["name"] for t in self.traverses]
-
-    def file(self, name: str) -> Path:
-        """Events file of traverse ``name``."""
-        return self.folder / self.traverse(name)["file"]
-
-    def edges_file(self, name: str) -> Path:
-        """Ground-truth edges file of traverse ``name``."""
-        return self.folder / self.traverse(name)["edges_file"]
-
-    @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> Manifest:
-        """Read ``manifest.json`` (or the folder holding it)."""
-        path = Path(path)
-        if path.is_dir():
-            path = path / "manifest.json"
-        return cls(path, json.loads(path.read_text()))
 
 
 def _write_json(path: Path, data: dict, overwrite: bool) -> None:
