@@ -109,16 +109,11 @@ def input_norm(presentation: str) -> str:
 
 def spikes(net, frames):
     """The spikes of ``net`` on ``frames`` (seed 0): its energy rows per layer, firing rates
-    per layer (Hz), their mean and the steps simulated."""
-    import jax
+    per layer (Hz), their mean and the steps simulated (:func:`evvpr.inference_energy.inference_energy`)."""
+    from evvpr.inference_energy import inference_energy
 
-    from evvpr.snn.counts import firing_rates, layer_counts
-    from evvpr.snn.simulation import simulate
-
-    sim = simulate(net, frames, key=jax.random.key(0), count=True)
-    rates = firing_rates(net, sim.counts, sim.steps)
-    rows = layer_counts(net, frames.shape[-2:], counts=sim.counts, steps=sim.steps)
-    return rows, rates, float(np.mean(list(rates.values()))), sim.steps
+    counted = inference_energy(net, frames, devices=())
+    return list(counted.layers), counted.firing_rates_hz, counted.mean_firing_rate_hz, counted.timesteps
 
 
 def places(pairs, per_traverse: int) -> np.ndarray:
@@ -160,9 +155,9 @@ def main() -> None:
     import torch
 
     from converters import ConvertConfig, convert
-    from evvpr import energy
     from evvpr.edges.data import PairsConfig, build_pairs
     from evvpr.edges.train import evaluate_pairs
+    from evvpr.inference_energy import inference_energy
     from evvpr.io.atomic import atomic_output
     from evvpr.provenance import machine
     from evvpr.snn.checkpoint import save_network
@@ -277,18 +272,14 @@ def main() -> None:
     # ----------------------------------------------------------------- energy
     t0 = time.perf_counter()
     nf = int(cfg["energy"]["frames"])
-    rows_s, rates, mean_rate, steps_s = spikes(best, test.inputs[:nf])
-    rows_c = energy.count_torch(cnn, torch.from_numpy(test_img.inputs[:1]))
-    table_vi = []
-    for model_name, rows, devices, steps in (("evreconnet-c", rows_c, ("cpu", "gpu"), 1),
-                                             ("evreconnet-s", rows_s, ("loihi", "spinnaker2"), steps_s)):
-        for device in devices:
-            for mode in ("keras-spiking", "measured"):
-                est = energy.estimate(rows, device, timesteps=steps, dt=best.config.dt, mode=mode)
-                table_vi.append({"model": model_name, "device": device, "mode": mode, "timesteps": steps,
-                                 "mean_firing_rate_hz": None if model_name == "evreconnet-c" else mean_rate,
-                                 "joules_per_inference": est.total_j, "synops": est.synops,
-                                 "neuron_updates": est.neuron_updates})
+    costs = {"evreconnet-c": inference_energy(cnn, test_img.inputs[:1]),  # cpu, gpu; both modes
+             "evreconnet-s": inference_energy(best, test.inputs[:nf])}  # loihi, spinnaker2; seed 0
+    spiking = costs["evreconnet-s"]
+    rows_s, rates, mean_rate = spiking.layers, spiking.firing_rates_hz, spiking.mean_firing_rate_hz
+    table_vi = [{"model": model_name, "device": est.device.name, "mode": est.mode, "timesteps": est.timesteps,
+                 "mean_firing_rate_hz": cost.mean_firing_rate_hz, "joules_per_inference": est.total_j,
+                 "synops": est.synops, "neuron_updates": est.neuron_updates}
+                for model_name, cost in costs.items() for est in cost.estimates]
     layers_vi = {"evreconnet-s": [
         {"layer": r.name, "kind": r.kind, "connections": r.connections, "neurons": r.neurons,
          "synaptic_events": r.synaptic_events, "input_rate_hz": r.input_rate_hz} for r in rows_s]}
