@@ -10,6 +10,7 @@ Entity paths (``<name>``: traverse, ``<method>``: evaluation method or edge file
     traverses/<name>/info               TextDocument (static): file, condition, clock offset, counts
     traverses/<name>/events/image       Image: the representation (default: Ev-ReconNet's event
                                         image) of the window [t - dt_us, t + dt_us) of each place
+                                        (dt_us: the representation's, by default the place's)
     traverses/<name>/events/points      Points2D: at most max_events events of that window
                                         (evenly strided), ON red, OFF blue, at the pixel centres
     traverses/<name>/frame              Image: the APS frame nearest each place, at its own time
@@ -195,7 +196,7 @@ def _read_evaluation(folder: Path) -> tuple[dict[str, Any], dict[str, dict[str, 
         settings, places = summary["settings"], summary["places"]
         names = [settings["database"], *settings["queries"]]
         missing = [n for n in names if n not in places]
-        SamplingConfig(**settings["sampling"])
+        SamplingConfig.from_dict(settings["sampling"])
     except (KeyError, TypeError, ValueError) as exc:
         raise TraverseError(f"summary lacks or mistypes {exc}", path=summary_path) from None
     if missing:
@@ -461,7 +462,7 @@ def record(
         Place sampling (default: the evaluation's, else :class:`SamplingConfig()`).
     representation
         Event representation logged at each place (default: the Ev-ReconNet event
-        image of half-width ``sampling.dt_us``).
+        image of the place's window, half-width ``sampling.place_dt_us``).
     max_places
         Images per traverse and edge file at most (evenly spaced); None: every place.
     max_events
@@ -497,8 +498,8 @@ def record(
     summary, recalls = _read_evaluation(folder) if folder is not None else (None, {})
     traverses = _traverses(recordings, summary)
     if sampling is None:
-        sampling = SamplingConfig(**summary["settings"]["sampling"]) if summary is not None else SamplingConfig()
-    representation = representation or RepresentConfig(kind="image", dt_us=sampling.dt_us)
+        sampling = SamplingConfig() if summary is None else SamplingConfig.from_dict(summary["settings"]["sampling"])
+    representation = representation or RepresentConfig(kind="image", dt_us=sampling.place_dt_us)
     edge_files = _edge_files(traverses, edges, folder)
     places = {name: place_samples(t, sampling) for name, t in traverses.items()}
     gps = {name: read_gps(t.path) for name, t in traverses.items()}

@@ -10,8 +10,18 @@ import pytest
 
 from evvpr.errors import DestinationExistsError, EventFormatError
 from evvpr.events import Events, SensorSize
-from evvpr.viz import (CORRECT_RGB, NO_POSITIVE_RGB, OFF_RGB, ON_RGB, WRONG_RGB, event_points, map_xy,
-                       match_colors, record, subsample)
+from evvpr.viz import (
+    CORRECT_RGB,
+    NO_POSITIVE_RGB,
+    OFF_RGB,
+    ON_RGB,
+    WRONG_RGB,
+    event_points,
+    map_xy,
+    match_colors,
+    record,
+    subsample,
+)
 from evvpr.vpr.datasets import SamplingConfig, TraverseError, place_samples, read_gps
 
 METHODS = ("raw", "canny-aps")
@@ -21,10 +31,10 @@ METHODS = ("raw", "canny-aps")
 def world(tmp_path_factory):
     """A two-traverse synthetic world and an evaluation of it (8 places each)."""
     import torch
-    from sim.scenes import WorldSpec, synth
 
     from evvpr.vpr.datasets import synthetic_traverses
     from evvpr.vpr.evaluate import evaluate
+    from sim.scenes import WorldSpec, synth
 
     torch.set_num_threads(1)
     spec = WorldSpec(route_m=220.0, place_spacing_m=20.0, window_us=4000, warmup_us=2000, render_hz=500.0,
@@ -116,8 +126,11 @@ def test_record_evaluation_logs_traverses_edges_and_matches(world, tmp_path):
         # the event points of each place: min(max_events, the events of its window), ON/OFF colours only
         from evvpr.io.h5 import H5Reader
 
+        dt = SamplingConfig.from_dict(json.loads((world["eval"] / "summary.json").read_text())["settings"]
+                                      ["sampling"]).place_dt_us
+        assert dt == SamplingConfig().place_dt_us  # frame methods only: the default window
         with H5Reader(places.traverse.path) as r:
-            in_window = [np.subtract(*r.find_window(t - 100_000, t + 100_000)[::-1]) for t in places.t_us.tolist()]
+            in_window = [np.subtract(*r.find_window(t - dt, t + dt)[::-1]) for t in places.t_us.tolist()]
         points = values(store, f"/traverses/{name}/events/points", "Points2D:positions")
         assert [len(p) for p in points] == [min(50, k) for k in in_window] and min(in_window) > 0
         colours = {c for row in values(store, f"/traverses/{name}/events/points", "Points2D:colors") for c in row}

@@ -14,9 +14,10 @@ Positions are the fixes' UTM coordinates linearly interpolated to each sample ti
 Samples are dropped, and counted by reason in :attr:`Places.skipped`, when they lie
 outside the GPS span (``outside_gps``), inside a gap between fixes longer than
 ``max_gap_s`` (``gps_gap``), outside the events' span (``outside_events``), or when
-their event window ``[t - dt_us, t + dt_us)`` holds fewer than ``min_events`` events
-(``empty_window``). A recording without GPS, or with no sample left, raises
-:class:`TraverseError`.
+their event window ``[t - place_dt_us, t + place_dt_us)`` holds fewer than
+``min_events`` events (``empty_window``; in an evaluation, the window of its event
+methods' inputs, :func:`evvpr.vpr.evaluate.sample`). A recording without GPS, or
+with no sample left, raises :class:`TraverseError`.
 
 Adapters turn the datasets' own files into traverses (converted once into
 ``cache_dir``, streaming):
@@ -43,6 +44,7 @@ import numpy as np
 
 from evvpr.errors import EvvprError, SensorSizeError
 from evvpr.events import SensorSize
+from evvpr.inputs import SHIPPED_INPUT
 from evvpr.io.source import Gps
 
 __all__ = [
@@ -139,8 +141,12 @@ class SamplingConfig:
         Spacing of ``at="distance"``, metres.
     max_gap_s
         Longest gap between two fixes that positions are interpolated across, seconds.
-    dt_us
-        Half-width of the event window checked by ``min_events``, microseconds.
+    place_dt_us
+        Half-width of each place's event window ``[t - place_dt_us, t + place_dt_us)``,
+        microseconds: the window that ``min_events`` counts and that :mod:`evvpr.viz`
+        shows. An evaluation with event methods uses their input window
+        (:func:`evvpr.vpr.evaluate.sample`); the default is the shipped networks'
+        (:data:`~evvpr.inputs.SHIPPED_INPUT`). Stored as ``"dt_us"``.
     min_events
         Drop samples whose window holds fewer events (0: keep all).
     """
@@ -148,7 +154,7 @@ class SamplingConfig:
     at: str = "gps"
     every_m: float = 10.0
     max_gap_s: float = 2.0
-    dt_us: int = 100_000
+    place_dt_us: int = SHIPPED_INPUT.dt_us
     min_events: int = 0
 
     def __post_init__(self) -> None:
@@ -156,12 +162,22 @@ class SamplingConfig:
             raise ValueError(f"at must be one of {_SAMPLING}, found {self.at!r}")
         if not self.every_m > 0 or not self.max_gap_s > 0:
             raise ValueError(f"every_m and max_gap_s must be positive, found {self.every_m}, {self.max_gap_s}")
-        if int(self.dt_us) < 1 or int(self.min_events) < 0:
-            raise ValueError(f"dt_us must be positive and min_events >= 0, found {self.dt_us}, {self.min_events}")
+        if int(self.place_dt_us) < 1 or int(self.min_events) < 0:
+            raise ValueError(f"place_dt_us must be positive and min_events >= 0, found {self.place_dt_us}, "
+                             f"{self.min_events}")
 
     def to_dict(self) -> dict[str, Any]:
-        return {"at": self.at, "every_m": self.every_m, "max_gap_s": self.max_gap_s, "dt_us": int(self.dt_us),
-                "min_events": int(self.min_events)}
+        """JSON-ready, as evaluations store it (the window under ``"dt_us"``)."""
+        return {"at": self.at, "every_m": self.every_m, "max_gap_s": self.max_gap_s,
+                "dt_us": int(self.place_dt_us), "min_events": int(self.min_events)}
+
+    @classmethod
+    def from_dict(cls, document: dict[str, Any]) -> SamplingConfig:
+        """The config :meth:`to_dict` stored; raises TypeError for unknown keys."""
+        document = dict(document)
+        if "dt_us" in document:
+            document["place_dt_us"] = document.pop("dt_us")
+        return cls(**document)
 
 
 @dataclass(frozen=True, eq=False)
@@ -340,7 +356,7 @@ def place_samples(traverse: Traverse | str | os.PathLike[str], config: SamplingC
             places = places.subset((places.t_us >= info.t_first_us) & (places.t_us <= info.t_last_us),
                                    "outside_events")
         if config.min_events > 0:
-            dt = int(config.dt_us)
+            dt = int(config.place_dt_us)
             counts = np.array([np.subtract(*reader.find_window(t - dt, t + dt)[::-1]) for t in places.t_us.tolist()],
                               dtype=np.int64)
             places = places.subset(counts >= int(config.min_events), "empty_window")
@@ -368,7 +384,7 @@ def check_compatible(database: Places, queries: Places) -> None:
 # ================================================================ adapters
 def synthetic_traverses(folder: str | os.PathLike[str]) -> dict[str, Traverse]:
     """The traverses of a synthetic world folder (its ``manifest.json``), by name."""
-    from sim.scenes import Manifest
+    from evvpr.io.manifest import Manifest
 
     folder = Path(folder)
     if not (folder / "manifest.json").is_file() and not folder.is_file():
@@ -482,7 +498,7 @@ def brisbane_gps(nmea_path: str | os.PathLike[str], entry: BrisbaneEntry, *, clo
 
 
 def _convert_cached(src: Path, dst: Path, *, overwrite: bool, progress, **kwargs) -> None:
-    from evvpr.pipeline import convert
+    from evvpr.io.convert import convert
 
     if dst.is_file() and not overwrite:
         return
@@ -491,7 +507,8 @@ def _convert_cached(src: Path, dst: Path, *, overwrite: bool, progress, **kwargs
 
 def brisbane_traverses(root: str | os.PathLike[str], cache_dir: str | os.PathLike[str], *,
                        names: Sequence[str] | None = None,
-                       config: BrisbaneConfig | str | os.PathLike[str] | None = None, include_night: bool = False, overwrite: bool = False,
+                       config: BrisbaneConfig | str | os.PathLike[str] | None = None, include_night: bool = False,
+                       overwrite: bool = False,
                        progress: Callable[[str], None] | None = None) -> dict[str, Traverse]:
     """Brisbane-Event-VPR traverses from a local copy of the dataset.
 

@@ -16,8 +16,14 @@ Each method gets its own descriptor (by default a fresh ``descriptor`` from the
 registry, clusters fitted on that method's database images; with ``train=`` it is
 also trained on them: the paper's *on-dataset* regime; or given ready in
 ``descriptors=``). Places are sampled once per traverse and shared by all methods;
-when an event method is evaluated, samples whose event window is empty are dropped
-(counted in the report).
+when event methods are evaluated, samples without an event in the narrowest of their
+input windows are dropped (counted in the report); each method reads its own window.
+
+:func:`evaluate` composes the steps, each usable alone: :func:`sample` (places and
+ground truth), :func:`method_images` (reconstruct: each method's images),
+:func:`describe` (fit the method's descriptor on its database images),
+:func:`match` (nearest database places), :func:`score` (Recall@N and
+precision-recall) and :func:`write_report` (the files below).
 
 Written into ``out_dir``:
 
@@ -56,6 +62,7 @@ from typing import Any
 import numpy as np
 
 from evvpr.errors import DestinationExistsError, RegistryError
+from evvpr.inputs import InputSpec
 from evvpr.io.atomic import atomic_output
 from evvpr.metrics.retrieval import (
     DEFAULT_NS,
@@ -77,6 +84,12 @@ __all__ = [
     "MethodResult",
     "EvaluationReport",
     "method_images",
+    "Sampled",
+    "sample",
+    "describe",
+    "match",
+    "score",
+    "write_report",
     "evaluate",
 ]
 
@@ -222,7 +235,7 @@ def _stored(path: Path, group: str, times: np.ndarray, what: str) -> np.ndarray:
 
 def method_images(method: str, places: Places, *, reconstructor: Any = None, cache_dir: Path | None = None,
                   progress: Callable[[int, int], None] | None = None) -> np.ndarray:
-    """The images a descriptor sees for ``method`` at each place.
+    """Step 2, reconstruct: the images a descriptor sees for ``method`` at each place.
 
     Parameters
     ----------
@@ -352,7 +365,7 @@ def _thumb(image: np.ndarray) -> np.ndarray:
     return a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else np.clip(a.astype(np.float32), 0.0, 1.0)
 
 
-# ============================================================= evaluation
+# ============================================================= the steps
 def _load_reconstructors(methods: Sequence[str], given: Mapping[str, Any]) -> dict[str, Any]:
     from evvpr.edges.registry import RECONSTRUCTORS, load_reconstructor
 
@@ -371,19 +384,125 @@ def _load_reconstructors(methods: Sequence[str], given: Mapping[str, Any]) -> di
     return out
 
 
-def _descriptor_for(method: str, images: np.ndarray, places: Places, *, descriptor, descriptor_options, weights,
-                    descriptors, train, fit_images: int, seed: int, models_dir: Path, files: list[Path]):
+@dataclass(frozen=True, eq=False)
+class Sampled:
+    """The places of an evaluation (:func:`sample`).
+
+    Attributes
+    ----------
+    database
+        Places of the database traverse.
+    queries
+        Places of every query traverse, in the order given.
+    ground_truth
+        Query name -> per query place the int64 indices of the database places within
+        the radius (:func:`~evvpr.metrics.retrieval.ground_truth`), for the query
+        sets that overlap the database only.
+    skipped
+        The other query sets, each ``{"query": name, "reason": text}``.
+    sampling
+        The sampling used, with the event methods' window.
+    """
+
+    database: Places
+    queries: tuple[Places, ...]
+    ground_truth: dict[str, list[np.ndarray]]
+    skipped: tuple[dict[str, str], ...]
+    sampling: SamplingConfig
+
+    @property
+    def active(self) -> list[Places]:
+        """The query sets evaluated: those with a ground truth."""
+        return [q for q in self.queries if q.name in self.ground_truth]
+
+
+def sample(database: Traverse, queries: Sequence[Traverse], sampling: SamplingConfig, *,
+           inputs: Sequence[InputSpec] = (), radius_m: float = DEFAULT_RADIUS_M) -> Sampled:
+    """Step 1, sample: the places of every traverse, and the ground truth of every query set.
+
+    Places are sampled once per traverse and shared by all methods. With event
+    ``inputs`` and no window check asked (``sampling.min_events == 0``), a place needs
+    one event in the narrowest input window (``place_dt_us``), so every event method
+    finds events at every place; each still reads its own window.
+
+    Parameters
+    ----------
+    database, queries
+        The traverses.
+    sampling
+        Where places are sampled.
+    inputs
+        The inputs of the methods' reconstructors
+        (:attr:`~evvpr.edges.registry.Reconstructor.input`).
+    radius_m
+        Ground-truth radius, metres.
+
+    Raises
+    ------
+    TraverseError
+        For a traverse without places, or when no query set has a place within
+        ``radius_m`` of the database.
+    SensorSizeError
+        If a query traverse's sensor differs from the database's.
+    """
+    windows = [spec.dt_us for spec in inputs if spec.is_events]
+    if windows and sampling.min_events == 0:
+        sampling = replace(sampling, min_events=1, place_dt_us=min(windows))
+    db = place_samples(database, sampling)
+    query_places = tuple(place_samples(q, sampling) for q in queries)
+    for qp in query_places:
+        check_compatible(db, qp)
+    truth, skipped = {}, []
+    for qp in query_places:
+        gt = ground_truth(qp.xy, db.xy, radius_m=radius_m)
+        if any(len(g) for g in gt):
+            truth[qp.name] = gt
+        else:
+            skipped.append({"query": qp.name, "reason": f"no query place within {radius_m:g} m of any "
+                                                         f"database place ({len(qp)} places)"})
+    if not truth:
+        raise TraverseError(f"no query traverse overlaps the database within {radius_m:g} m: "
+                            + "; ".join(s["query"] for s in skipped), path=db.traverse.path)
+    return Sampled(db, query_places, truth, tuple(skipped), sampling)
+
+
+def describe(method: str, images: np.ndarray, places: Places, *, descriptor: Any = "netvlad",
+             descriptor_options: Mapping[str, Any] | None = None, weights: str | os.PathLike[str] | None = None,
+             descriptors: Mapping[str, Any] | None = None, train: Any = None, fit_images: int = 1000, seed: int = 0,
+             models_dir: Path | None = None, files: list[Path] | None = None) -> tuple[Any, np.ndarray]:
+    """Step 3, describe: the descriptor of ``method``, fitted on its database images, and their descriptors.
+
+    Parameters
+    ----------
+    method
+        The method's name (it seeds the fit).
+    images
+        (N, H, W): the method's images of the database places (:func:`method_images`).
+    places
+        The database places.
+    descriptor, descriptor_options, weights, descriptors, train, fit_images, seed
+        As in :func:`evaluate`: a ready descriptor of ``descriptors`` is used as it is,
+        a fitted ``descriptor`` object too; otherwise a new one is fitted (and with
+        ``train`` trained, then saved as ``models_dir/<method>``).
+    files
+        Written files are appended here.
+
+    Returns
+    -------
+    descriptor, numpy.ndarray
+        The descriptor and the database descriptors, (N, D).
+    """
     from evvpr.vpr.registry import load_descriptor
 
     if descriptors is not None and method in descriptors:
         d = descriptors[method]
         if not d.fitted:
             raise ValueError(f"the descriptor given for method {method!r} is not fitted")
-        return d
+        return d, d(images)
     if isinstance(descriptor, str | os.PathLike):
         d = load_descriptor(descriptor, weights=weights, **dict(descriptor_options or {}))
     elif descriptor.fitted:
-        return descriptor
+        return descriptor, descriptor(images)
     else:  # an unfitted object: a copy per method, fitted on that method's images
         import copy
 
@@ -399,12 +518,120 @@ def _descriptor_for(method: str, images: np.ndarray, places: Places, *, descript
             train_descriptor(d, data, train, rng=rng)
             models_dir.mkdir(parents=True, exist_ok=True)
             st, js = d.save(models_dir / method, overwrite=True)
-            files.extend([st, js])
+            if files is not None:
+                files.extend([st, js])
         else:
             d.fit(images[pick], rng=rng)
-    return d
+    return d, d(images)
 
 
+def match(descriptor: Any, images: np.ndarray, database: np.ndarray, *, k: int):
+    """Step 4, match: the ``k`` most similar database places of each query image.
+
+    Parameters
+    ----------
+    descriptor
+        The method's fitted descriptor (:func:`describe`).
+    images
+        (M, H, W): the method's images of the query places.
+    database
+        (N, D): the database descriptors.
+
+    Returns
+    -------
+    evvpr.vpr.match.Matches
+    """
+    from evvpr.vpr.match import search
+
+    return search(descriptor(images), database, k=k, metric=descriptor.metric)
+
+
+def score(method: str, query: str, matches, truth: Sequence[np.ndarray], *, ns: Sequence[int],
+          n_database: int) -> MethodResult:
+    """Step 5, score: Recall@N and both precision-recall curves of one method on one query set.
+
+    Parameters
+    ----------
+    method, query
+        Names recorded in the result.
+    matches
+        The method's :class:`~evvpr.vpr.match.Matches` of the query places (:func:`match`).
+    truth
+        Per query place, the indices of the database places within the radius.
+    ns
+        N of Recall@N.
+    n_database
+        Database places.
+    """
+    recall = recall_at_n(matches.indices, truth, ns=ns)
+    correct, has = best_match_correct(matches.best, truth)
+    sim = matches.best_similarity
+    return MethodResult(method, query, recall, pr_curve_threshold(sim, correct),
+                        pr_curve_single_best(sim, correct, has), n_database, matches.best.copy(), sim.copy(), correct)
+
+
+def _example_places(truth: Sequence[np.ndarray], n: int) -> np.ndarray:
+    """Indices of at most ``n`` query places with a positive, evenly spread."""
+    with_pos = np.flatnonzero([len(g) > 0 for g in truth])
+    take = min(int(n), len(with_pos))
+    if not take:
+        return np.empty(0, np.int64)
+    return with_pos[np.unique(np.linspace(0, len(with_pos) - 1, take).round().astype(int))]
+
+
+def _examples(index: np.ndarray, result: MethodResult, images: np.ndarray, db_images: np.ndarray, query: Places,
+              database: Places, truth: Sequence[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, bool]]:
+    """Thumbnails (query, retrieved, nearest true database place, correct) of the example places."""
+    rows = []
+    for i in index.tolist():
+        nearest = int(truth[i][np.argmin(((database.xy[truth[i]] - query.xy[i]) ** 2).sum(1))])
+        rows.append((_thumb(images[i]), _thumb(db_images[int(result.best[i])]), _thumb(db_images[nearest]),
+                     bool(result.correct[i])))
+    return rows
+
+
+def write_report(report: EvaluationReport, places: Sampled,
+                 examples: Mapping[str, Mapping[str, list]], *, started: float) -> None:
+    """Step 6, report: write the report's files into ``report.out_dir`` (see the module notes).
+
+    Per query set ``recall.md``, ``recall.csv``, ``recall.json``, ``pr_curves.png`` and
+    ``matches.png``; then, with ``report.seconds`` the time since ``started``
+    (:func:`time.perf_counter`), ``summary.md`` and ``summary.json``. Every written
+    path is appended to ``report.files``.
+    """
+    out, files, radius_m = report.out_dir, report.files, report.settings["radius_m"]
+    db = places.database
+    for qp in places.active:
+        results = report.results[qp.name]
+        folder = out / qp.name
+        folder.mkdir(parents=True, exist_ok=True)
+        rows = [r.row() for r in results.values()]
+        counts = next(iter(results.values())).recall
+        note = (f"\nDatabase {db.name} ({len(db)} places), query {qp.name} ({len(qp)} places; "
+                f"{counts.n_without_positive} without a database place within {radius_m:g} m, left out of Recall@N). "
+                f"Recall and R@100%P in %, AUC in [0, 1].\n")
+        _write_text(folder / "recall.md", f"# Recall@N within {radius_m:g} m: query {qp.name}\n\n" + _markdown(rows)
+                    + note, files)
+        _write_text(folder / "recall.csv", _csv(rows), files)
+        _write_text(folder / "recall.json", json.dumps(
+            {"query": qp.name, "database": db.name, "radius_m": radius_m,
+             "query_t_us": qp.t_us.tolist(), "database_t_us": db.t_us.tolist(),
+             "methods": {m: r.to_dict() for m, r in results.items()}}, indent=1), files)
+        _save_figure(_pr_figure(qp.name, results, radius_m), folder / "pr_curves.png", files)
+        if any(examples[qp.name].values()):
+            _save_figure(_matches_figure(qp.name, examples[qp.name]), folder / "matches.png", files)
+    report.seconds = round(time.perf_counter() - started, 2)
+    table = [{"method": m, **{q: r1.get(m, float("nan")) for q, r1 in report.recall_at_1().items()}}
+             for m in report.settings["methods"]]
+    skipped = "".join(f"\n- skipped query {s['query']}: {s['reason']}" for s in report.skipped)
+    dropped = "".join(f"\n- {name}: {p['n_places']} places, dropped {p['skipped']}" for name, p in
+                      report.places.items() if p["skipped"])
+    _write_text(out / "summary.md", f"# Recall@1 (%) within {radius_m:g} m, database {db.name}\n\n"
+                + _markdown(table) + (skipped or "") + (dropped or "") + "\n", files)
+    _write_text(out / "summary.json", json.dumps(report.to_dict(), indent=1, default=str), files)
+
+
+# ============================================================= evaluation
 def evaluate(
     database: Traverse | str | os.PathLike[str],
     queries: Sequence[Traverse | str | os.PathLike[str]],
@@ -427,6 +654,10 @@ def evaluate(
     progress: Callable[[str, int, int], None] | None = None,
 ) -> EvaluationReport:
     """Evaluate place recognition of every method on every query traverse.
+
+    The steps: :func:`sample` the places, reconstruct each method's images
+    (:func:`method_images`), :func:`describe` the database, :func:`match` and
+    :func:`score` each query set, :func:`write_report`.
 
     Parameters
     ----------
@@ -458,7 +689,8 @@ def evaluate(
         N of Recall@N.
     sampling
         How places are sampled (:class:`~evvpr.vpr.datasets.SamplingConfig`); with an
-        event method and ``min_events = 0``, ``min_events = 1`` is used.
+        event method and ``min_events = 0``, places need one event in the narrowest
+        window of the event methods' inputs (:func:`sample`).
     train
         A :class:`~evvpr.vpr.train.TrainConfig` to train each method's descriptor on
         its database images (on-dataset), or None to only fit its clusters.
@@ -477,8 +709,6 @@ def evaluate(
     -------
     EvaluationReport
     """
-    from evvpr.vpr.match import search
-
     started = time.perf_counter()
     out = Path(out_dir)
     if (out / "summary.json").exists() and not overwrite:
@@ -496,69 +726,34 @@ def evaluate(
     names = [db_traverse.name] + [q.name for q in q_traverses]
     if len(set(names)) != len(names):
         raise ValueError(f"traverse names must differ (they name the outputs), found {names}")
-    event_methods = [m for m in methods if m in reconstructors and reconstructors[m].input_kind != "aps"]
-    if event_methods and sampling.min_events == 0:
-        dt = int(reconstructors[event_methods[0]].settings.get("dt_us", sampling.dt_us))
-        sampling = replace(sampling, min_events=1, dt_us=dt)
-    db_places = place_samples(db_traverse, sampling)
-    q_places = [place_samples(q, sampling) for q in q_traverses]
-    for qp in q_places:
-        check_compatible(db_places, qp)
-    report = EvaluationReport(out)
-    report.places = {p.name: p.summary() for p in [db_places, *q_places]}
-    gts, active = {}, []
-    for qp in q_places:
-        gt = ground_truth(qp.xy, db_places.xy, radius_m=radius_m)
-        if not any(len(g) for g in gt):
-            report.skipped.append({"query": qp.name, "reason": f"no query place within {radius_m:g} m of any "
-                                                                f"database place ({len(qp)} places)"})
-            continue
-        gts[qp.name] = gt
-        active.append(qp)
-    if not active:
-        raise TraverseError(f"no query traverse overlaps the database within {radius_m:g} m: "
-                            + "; ".join(s["query"] for s in report.skipped), path=db_traverse.path)
+    places = sample(db_traverse, q_traverses, sampling, inputs=[r.input for r in reconstructors.values()],
+                    radius_m=radius_m)
+    report = EvaluationReport(out, places={p.name: p.summary() for p in [places.database, *places.queries]},
+                              skipped=list(places.skipped))
     out.mkdir(parents=True, exist_ok=True)
-    files = report.files
-    example_index = {}
-    for qp in active:
-        with_pos = np.flatnonzero([len(g) > 0 for g in gts[qp.name]])
-        take = min(int(n_examples), len(with_pos))
-        example_index[qp.name] = with_pos[np.unique(np.linspace(0, len(with_pos) - 1, take).round().astype(int))] \
-            if take else np.empty(0, np.int64)
-    examples: dict[str, dict[str, list]] = {qp.name: {} for qp in active}
+    shown = {qp.name: _example_places(places.ground_truth[qp.name], n_examples) for qp in places.active}
+    examples: dict[str, dict[str, list]] = {qp.name: {} for qp in places.active}
     descriptor_settings = {}
-    total = len(methods) * (1 + len(active))
-    done = 0
+    total, done = len(methods) * (1 + len(places.active)), 0
     for method in methods:
-        cache_dir = out / "edges" / method
-        recon = reconstructors.get(method)
-        db_images = method_images(method, db_places, reconstructor=recon, cache_dir=cache_dir)
-        d = _descriptor_for(method, db_images, db_places, descriptor=descriptor,
-                            descriptor_options=descriptor_options, weights=weights, descriptors=descriptors,
-                            train=train, fit_images=fit_images, seed=seed, models_dir=out / "models", files=files)
+        recon, cache_dir = reconstructors.get(method), out / "edges" / method
+        db_images = method_images(method, places.database, reconstructor=recon, cache_dir=cache_dir)
+        d, db_desc = describe(method, db_images, places.database, descriptor=descriptor,
+                              descriptor_options=descriptor_options, weights=weights, descriptors=descriptors,
+                              train=train, fit_images=fit_images, seed=seed, models_dir=out / "models",
+                              files=report.files)
         descriptor_settings[method] = d.settings
-        db_desc = d(db_images)
         done += 1
         if progress is not None:
             progress(f"{method}: database", done, total)
-        for qp in active:
+        for qp in places.active:
             q_images = method_images(method, qp, reconstructor=recon, cache_dir=cache_dir)
-            matches = search(d(q_images), db_desc, k=max(ns), metric=d.metric)
-            gt = gts[qp.name]
-            recall = recall_at_n(matches.indices, gt, ns=ns)
-            correct, has = best_match_correct(matches.best, gt)
-            sim = matches.best_similarity
-            report.results.setdefault(qp.name, {})[method] = MethodResult(
-                method, qp.name, recall, pr_curve_threshold(sim, correct), pr_curve_single_best(sim, correct, has),
-                len(db_places), matches.best.copy(), sim.copy(), correct)
-            rows = []
-            for i in example_index[qp.name].tolist():
-                nearest = int(gt[i][np.argmin(((db_places.xy[gt[i]] - qp.xy[i]) ** 2).sum(1))])
-                best = int(matches.best[i])
-                rows.append((_thumb(q_images[i]), _thumb(db_images[best]), _thumb(db_images[nearest]),
-                             bool(correct[i])))
-            examples[qp.name][method] = rows
+            truth = places.ground_truth[qp.name]
+            result = score(method, qp.name, match(d, q_images, db_desc, k=max(ns)), truth, ns=ns,
+                           n_database=len(places.database))
+            report.results.setdefault(qp.name, {})[method] = result
+            examples[qp.name][method] = _examples(shown[qp.name], result, q_images, db_images, qp, places.database,
+                                                  truth)
             done += 1
             if progress is not None:
                 progress(f"{method}: {qp.name}", done, total)
@@ -571,37 +766,10 @@ def evaluate(
         "descriptor_options": dict(descriptor_options or {}),
         "radius_m": radius_m,
         "ns": list(ns),
-        "sampling": sampling.to_dict(),
+        "sampling": places.sampling.to_dict(),
         "train": None if train is None else train.to_dict(),
         "seed": seed,
         "descriptors": descriptor_settings,
     }
-    for qp in active:
-        results = report.results[qp.name]
-        folder = out / qp.name
-        folder.mkdir(parents=True, exist_ok=True)
-        rows = [r.row() for r in results.values()]
-        counts = next(iter(results.values())).recall
-        note = (f"\nDatabase {db_traverse.name} ({len(db_places)} places), query {qp.name} ({len(qp)} places; "
-                f"{counts.n_without_positive} without a database place within {radius_m:g} m, left out of Recall@N). "
-                f"Recall and R@100%P in %, AUC in [0, 1].\n")
-        _write_text(folder / "recall.md", f"# Recall@N within {radius_m:g} m: query {qp.name}\n\n" + _markdown(rows)
-                    + note, files)
-        _write_text(folder / "recall.csv", _csv(rows), files)
-        _write_text(folder / "recall.json", json.dumps(
-            {"query": qp.name, "database": db_traverse.name, "radius_m": radius_m,
-             "query_t_us": qp.t_us.tolist(), "database_t_us": db_places.t_us.tolist(),
-             "methods": {m: r.to_dict() for m, r in results.items()}}, indent=1), files)
-        _save_figure(_pr_figure(qp.name, results, radius_m), folder / "pr_curves.png", files)
-        if any(examples[qp.name].values()):
-            _save_figure(_matches_figure(qp.name, examples[qp.name]), folder / "matches.png", files)
-    report.seconds = round(time.perf_counter() - started, 2)
-    table = [{"method": m, **{q: r1.get(m, float("nan")) for q, r1 in report.recall_at_1().items()}}
-             for m in methods]
-    skipped = "".join(f"\n- skipped query {s['query']}: {s['reason']}" for s in report.skipped)
-    dropped = "".join(f"\n- {name}: {p['n_places']} places, dropped {p['skipped']}" for name, p in
-                      report.places.items() if p["skipped"])
-    _write_text(out / "summary.md", f"# Recall@1 (%) within {radius_m:g} m, database {db_traverse.name}\n\n"
-                + _markdown(table) + (skipped or "") + (dropped or "") + "\n", files)
-    _write_text(out / "summary.json", json.dumps(report.to_dict(), indent=1, default=str), files)
+    write_report(report, places, examples, started=started)
     return report

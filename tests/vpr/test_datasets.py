@@ -4,6 +4,7 @@ and DDD17 adapters on small files written here in those datasets' layouts."""
 from __future__ import annotations
 
 import datetime as dt
+import json
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import utm
 
 from evvpr.errors import SensorSizeError
 from evvpr.events import Events, SensorSize
+from evvpr.inputs import SHIPPED_INPUT
 from evvpr.io.h5 import H5Reader, H5Writer
 from evvpr.io.source import Chunk, Frames, Gps
 from evvpr.vpr.datasets import (
@@ -26,6 +28,7 @@ from evvpr.vpr.datasets import (
     interpolate_gps,
     load_brisbane_config,
     place_samples,
+    synthetic_traverses,
 )
 
 SIZE = SensorSize(30, 40)
@@ -90,11 +93,39 @@ def test_places_every_n_metres_skip_the_gps_gap(rec):
 
 
 def test_places_at_frames_drop_empty_windows(rec):
-    p = place_samples(rec, SamplingConfig(at="frames", max_gap_s=1.0, min_events=1, dt_us=100_000))
+    p = place_samples(rec, SamplingConfig(at="frames", max_gap_s=1.0, min_events=1, place_dt_us=100_000))
     # frames at 8.5 .. 10.5 s fall in the GPS gap; the one at 14.5 s has no event within 0.1 s
     assert p.skipped == {"gps_gap": 5, "empty_window": 1}
     assert 14_500_000 not in p.t_us and 14_000_000 in p.t_us
     assert len(p) == 41 - 6
+    wide = place_samples(rec, SamplingConfig(at="frames", max_gap_s=1.0, min_events=1, place_dt_us=600_000))
+    assert wide.skipped == {"gps_gap": 5} and 14_500_000 in wide.t_us  # its window reaches the events
+
+
+def test_sampling_window_defaults_to_the_shipped_input_and_is_stored_as_dt_us():
+    config = SamplingConfig(at="frames")
+    assert config.place_dt_us == SHIPPED_INPUT.dt_us == 30_000
+    doc = config.to_dict()
+    assert list(doc) == ["at", "every_m", "max_gap_s", "dt_us", "min_events"] and doc["dt_us"] == 30_000
+    assert SamplingConfig.from_dict(doc) == config
+    assert SamplingConfig.from_dict({**doc, "dt_us": 100_000}).place_dt_us == 100_000  # an earlier summary.json
+    with pytest.raises(TypeError, match="window"):
+        SamplingConfig.from_dict({**doc, "window": 1})
+    with pytest.raises(ValueError, match="place_dt_us must be positive"):
+        SamplingConfig(place_dt_us=0)
+
+
+def test_synthetic_traverses_read_the_world_manifest(tmp_path):
+    entries = [{"name": "day", "condition": "daytime", "file": "day.h5", "edges_file": "day_edges.h5"},
+               {"name": "dusk", "file": "d.h5", "edges_file": "d_edges.h5"}]
+    (tmp_path / "manifest.json").write_text(json.dumps({"traverses": entries}))
+    traverses = synthetic_traverses(tmp_path)
+    assert traverses == {
+        "day": Traverse("day", tmp_path / "day.h5", "daytime", "synthetic", tmp_path / "day_edges.h5"),
+        "dusk": Traverse("dusk", tmp_path / "d.h5", "dusk", "synthetic", tmp_path / "d_edges.h5"),  # no condition
+    }
+    with pytest.raises(TraverseError, match="no manifest.json"):
+        synthetic_traverses(tmp_path / "elsewhere")
 
 
 def test_interpolation_and_distance_times_analytic():
@@ -145,9 +176,9 @@ def test_shipped_brisbane_config():
 
 def brisbane_copy(root, store, t0_s: int):
     """A 3 s sunset1 bag (events, frames) and its NMEA log (1 Hz GGA + RMC), in the dataset's names."""
+    from evvpr.io.rosbag import EVENT_ARRAY_TYPE
     from tests.io.test_gps import gga, rmc, write_log
     from tests.io.test_rosbag import IMAGE_TYPE, event_array, image_msg, write_bag
-    from evvpr.io.rosbag import EVENT_ARRAY_TYPE
 
     rng = np.random.default_rng(1)
     entries = []
