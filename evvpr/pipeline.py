@@ -357,8 +357,7 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
     import torch
 
     from evvpr import energy
-    from evvpr.edges.data import represent_window
-    from evvpr.edges.registry import EVENT_INPUT_KINDS, load_reconstructor
+    from evvpr.edges.registry import load_reconstructor
     from evvpr.snn.reconstruct import SNNReconstructor
 
     for mode in modes:
@@ -370,8 +369,8 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
         recon = model if callable(model) else load_reconstructor(model)
         if steps_per_bin is not None and isinstance(recon, SNNReconstructor):
             recon = recon.with_steps_per_bin(steps_per_bin)
-        if recon.input_kind not in EVENT_INPUT_KINDS:
-            raise ValueError(f"{recon.name!r} reads {recon.input_kind} input; energy is counted for event networks")
+        if not recon.input.is_events:
+            raise ValueError(f"{recon.name!r} reads {recon.input}; energy is counted for event networks")
         loaded[recon.name] = recon
     recording = Path(recording)
     if frames < 1:
@@ -382,13 +381,12 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
         rates: dict[str, dict[str, float]] = {}
         chosen = None
         for name, recon in loaded.items():
-            dt = int(recon.settings["dt_us"])
+            dt = recon.input.dt_us
             if times_us is not None:
                 chosen = np.asarray(times_us, np.int64)
             elif chosen is None:
                 chosen = _busy_windows(reader, recording, frames, dt)
-            batch = np.stack([represent_window(reader.window(int(t) - dt, int(t) + dt), int(t),
-                                               input_kind=recon.input_kind, dt_us=dt, bins=recon.bins)
+            batch = np.stack([recon.input.represent(reader.window(int(t) - dt, int(t) + dt), int(t))
                               for t in chosen])
             spiking = isinstance(recon, SNNReconstructor)
             if spiking:
