@@ -80,8 +80,8 @@ def _print_summary(summary) -> None:
 
 # --------------------------------------------------------------- subcommands
 def _cmd_convert(args: argparse.Namespace) -> int:
+    from evvpr.io.convert import convert
     from evvpr.io.h5 import H5Options
-    from evvpr.pipeline import convert
 
     gps = None
     if args.gps is not None:
@@ -106,7 +106,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from evvpr.pipeline import summarise
+    from evvpr.io.convert import summarise
 
     with _progress(f"reading {Path(args.file).name}") as progress:
         summary = summarise(args.file, format=args.format, size=args.size, progress=progress, **_reader_options(args))

@@ -1,149 +1,30 @@
-"""The one place that chains stages: conversion, inspection and the demo.
+"""The one place that chains stages: edge scores on a synthetic world, energy on a
+recording, and the demo.
 
-Each function takes plain values (paths, dataclass configs), never CLI objects, and
-returns a small summary that the CLI prints.
+Each function takes plain values (paths, dataclass configs, loaded reconstructors),
+never CLI objects, and returns a small report that the CLI prints. With
+:mod:`evvpr.cli`, this is the only module of evvpr that builds a world
+(:func:`demo` calls :func:`sim.scenes.synth`); reading one needs only its
+manifest (:mod:`evvpr.io.manifest`). Conversion and inspection of recordings are
+:mod:`evvpr.io.convert`'s.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from evvpr.events import SensorSize
 from evvpr.energy import MODES
 from evvpr.io import h5
-from evvpr.io.formats import open_source
-from evvpr.io.gps import attach_gps
-from evvpr.io.source import Chunk, Gps
+from evvpr.io.manifest import Manifest
 
-__all__ = ["Summary", "convert", "summarise", "edge_scores", "score_edge_files", "EnergyReport", "energy_report",
-           "DEMO_METHODS", "DemoReport", "demo"]
-
-
-@dataclass
-class Summary:
-    """Counts of what a recording holds or what a stage produced."""
-
-    path: Path
-    size: SensorSize
-    sensor: str = ""
-    format: str = ""
-    n_events: int = 0
-    n_on: int = 0
-    t_first_us: int | None = None
-    t_last_us: int | None = None
-    counts: dict[str, int] = field(default_factory=lambda: {"frames": 0, "imu": 0, "triggers": 0, "gps": 0})
-
-    @property
-    def duration_s(self) -> float:
-        return 0.0 if self.t_first_us is None else (self.t_last_us - self.t_first_us) / 1e6
-
-    @property
-    def rate_hz(self) -> float:
-        return self.n_events / self.duration_s if self.duration_s > 0 else 0.0
-
-    def add(self, chunk: Chunk) -> None:
-        events = chunk.events
-        if events is not None and len(events):
-            self.n_events += len(events)
-            self.n_on += int(np.count_nonzero(events.p > 0))
-            if self.t_first_us is None:
-                self.t_first_us = int(events.t_us[0])
-            self.t_last_us = int(events.t_us[-1])
-        for name in self.counts:
-            value = getattr(chunk, name)
-            if value is not None:
-                self.counts[name] += len(value)
-
-    def lines(self) -> list[str]:
-        """Human-readable ``key: value`` lines."""
-        out = [
-            f"file: {self.path}",
-            f"format: {self.format}" if self.format else None,
-            f"sensor: {self.sensor}" if self.sensor else None,
-            f"size: {self.size} (height x width)",
-            f"events: {self.n_events:,} (on {self.n_on:,}, off {self.n_events - self.n_on:,})",
-        ]
-        if self.t_first_us is not None:
-            out += [
-                f"time: {self.t_first_us} us to {self.t_last_us} us",
-                f"duration: {self.duration_s:.6f} s",
-                f"rate: {self.rate_hz / 1e6:.3f} M events/s",
-            ]
-        out += [f"{name}: {count:,}" for name, count in self.counts.items()]
-        return [line for line in out if line is not None]
-
-
-def convert(
-    src: str | os.PathLike[str],
-    dst: str | os.PathLike[str],
-    *,
-    format: str | None = None,
-    size: SensorSize | None = None,
-    gps: Gps | None = None,
-    overwrite: bool = False,
-    options: h5.H5Options = h5.H5Options(),
-    progress: Callable[[Chunk], None] | None = None,
-    **reader_options: Any,
-) -> Summary:
-    """Convert any readable recording to the native HDF5 layout, streaming.
-
-    Parameters
-    ----------
-    src, dst
-        Input recording and output ``.h5`` path (written atomically).
-    format, size, reader_options
-        Passed to :func:`evvpr.io.open_source`.
-    gps
-        GPS fixes to store with the events (e.g. from :func:`evvpr.io.gps.read_nmea`).
-    progress
-        Called with each chunk once it is written.
-    """
-    source = open_source(src, format=format, size=size, **reader_options)
-    if gps is not None:
-        source = attach_gps(source, gps)
-    summary = Summary(Path(dst), source.size, source.sensor, source.format)
-
-    def step(chunk: Chunk) -> None:
-        summary.add(chunk)
-        if progress is not None:
-            progress(chunk)
-
-    h5.write(dst, source, overwrite=overwrite, options=options, progress=step)
-    return summary
-
-
-def summarise(
-    path: str | os.PathLike[str],
-    *,
-    format: str | None = None,
-    size: SensorSize | None = None,
-    progress: Callable[[Chunk], None] | None = None,
-    **reader_options: Any,
-) -> Summary:
-    """Summarise a recording. Native HDF5 files are summarised from their metadata
-    alone; other formats are decoded once, streaming."""
-    source = open_source(path, format=format, size=size, **reader_options)
-    if source.format == "h5":
-        with h5.H5Reader(path, size=size) as reader:
-            info = reader.info()
-            n_on = reader.count_by_polarity()[1]
-        attrs = info.attrs
-        return Summary(
-            Path(path), info.size, str(attrs.get("sensor", "")), "h5", info.n_events, n_on,
-            info.t_first_us, info.t_last_us, dict(info.counts),
-        )
-    summary = Summary(Path(path), source.size, source.sensor, source.format)
-    for chunk in source.chunks():
-        summary.add(chunk)
-        if progress is not None:
-            progress(chunk)
-    return summary
+__all__ = ["edge_scores", "score_edge_files", "EnergyReport", "busy_windows", "energy_report", "DEMO_METHODS",
+           "DemoReport", "demo"]
 
 
 def edge_scores(world: str | os.PathLike[str], models: dict[str, Any], work_dir: str | os.PathLike[str], *,
@@ -165,7 +46,6 @@ def edge_scores(world: str | os.PathLike[str], models: dict[str, Any], work_dir:
         Traverse name -> {"condition": ..., model name: mean MS-SSIM over its places}.
     """
     from evvpr.edges import reconstruct_recording
-    from sim.scenes import Manifest
 
     manifest = Manifest.load(world)
     work_dir = Path(work_dir)
@@ -214,7 +94,6 @@ def score_edge_files(world: str | os.PathLike[str],
     """
     from evvpr.edges import read_edges
     from evvpr.metrics.ssim import ms_ssim
-    from sim.scenes import Manifest
 
     manifest = Manifest.load(world)
     rows: dict[str, dict[str, Any]] = {}
@@ -237,11 +116,7 @@ def score_edge_files(world: str | os.PathLike[str],
     return rows
 
 
-SPIKING_DEVICES = ("loihi", "spinnaker2")
-"""Devices an SNN is costed on by default (a CNN: ``cpu`` and ``gpu``)."""
-
-
-@dataclass
+@dataclass(frozen=True, eq=False)
 class EnergyReport:
     """Energy per inference of edge reconstructors on event windows of one recording.
 
@@ -283,6 +158,7 @@ class EnergyReport:
                 "image_size": list(self.image_size), "rows": self.rows(), "firing_rates_hz": self.firing_rates_hz}
 
     def lines(self) -> list[str]:
+        """The table printed by ``evvpr energy``: one line per model, device and mode."""
         h, w = self.image_size
         out = [f"energy per inference ({w}x{h}, {len(self.times_us)} window(s) of {self.recording.name}):",
                f"  {'model':14s}{'device':>12s}{'mode':>15s}{'steps':>7s}{'J/inference':>13s}{'synops':>11s}"
@@ -294,16 +170,39 @@ class EnergyReport:
         return out
 
 
-def _busy_windows(reader, path: Path, n: int, dt_us: int) -> np.ndarray:
-    """``n`` window centres spread over the recording's non-empty windows: its APS frame
-    times when it has frames (a synthetic world is simulated around them), else windows
-    ``2 dt_us`` apart."""
+def busy_windows(reader: h5.H5Reader, n: int, dt_us: int) -> np.ndarray:
+    """``n`` window centres spread evenly over the recording's non-empty windows.
+
+    The candidates are the recording's APS frame times when it has frames (a synthetic
+    world is simulated around them), else centres ``2 dt_us`` apart (the middle of a
+    recording shorter than one window); a window ``[t - dt_us, t + dt_us)`` without
+    events is no candidate.
+
+    Parameters
+    ----------
+    reader
+        An open evvpr HDF5 recording.
+    n
+        Number of windows (fewer when fewer are non-empty).
+    dt_us
+        Window half-width, microseconds.
+
+    Returns
+    -------
+    numpy.ndarray
+        int64 (n,) window centres, microseconds, increasing.
+
+    Raises
+    ------
+    EmptyRecordingError
+        If the recording has no events, or no candidate window holds any.
+    """
     from evvpr.edges.data import EmptyRecordingError
     from evvpr.sampling import regular_times
 
     info = reader.info()
     if info.n_events == 0:
-        raise EmptyRecordingError("has no events", path=path)
+        raise EmptyRecordingError("has no events", path=reader.path)
     frames = reader.frames()
     if frames is not None and len(frames.t_us):
         candidates = np.asarray(frames.t_us, np.int64)
@@ -314,7 +213,7 @@ def _busy_windows(reader, path: Path, n: int, dt_us: int) -> np.ndarray:
     spans = [reader.find_window(int(t) - dt_us, int(t) + dt_us) for t in candidates]
     busy = candidates[np.array([stop > start for start, stop in spans], bool)]
     if len(busy) == 0:
-        raise EmptyRecordingError(f"has no events within {dt_us} us of any sample time", path=path)
+        raise EmptyRecordingError(f"has no events within {dt_us} us of any sample time", path=reader.path)
     return busy[np.linspace(0, len(busy) - 1, min(n, len(busy))).round().astype(int)]
 
 
@@ -324,24 +223,25 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
                   steps_per_bin: int | None = None) -> EnergyReport:
     """Energy per inference of edge reconstructors, counted on real windows of a recording.
 
-    A CNN (``evreconnet-c``) is counted from one forward pass (:func:`evvpr.energy.count_torch`,
-    one timestep); a spiking network (``evreconnet-s``) is simulated with spike counting
-    (:func:`evvpr.snn.simulation.simulate`) and costed from its measured activity.
+    Each model reads its own input (:attr:`~evvpr.edges.registry.Reconstructor.input`)
+    at the same window centres, and :func:`evvpr.inference_energy.inference_energy`
+    counts and costs it: a CNN (``evreconnet-c``) from one forward pass, a spiking
+    network (``evreconnet-s``) simulated with spike counting.
 
     Parameters
     ----------
     recording
         evvpr HDF5 recording.
     models
-        Registry names, checkpoint paths or loaded reconstructors.
+        Registry names, checkpoint paths or loaded reconstructors (event inputs).
     devices
         :data:`evvpr.energy.DEVICES` names; None: ``cpu`` and ``gpu`` for CNNs,
         ``loihi`` and ``spinnaker2`` for SNNs.
     modes
         :func:`evvpr.energy.estimate` modes.
     frames
-        Number of windows, spread over the recording's non-empty windows (ignored with
-        ``times_us``).
+        Number of windows (ignored with ``times_us``), spread over the windows that
+        hold events for every model (:func:`busy_windows` at the narrowest model window).
     times_us
         Window centres, microseconds.
     steps_per_bin
@@ -353,11 +253,13 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
         If the recording has no events.
     RegistryError
         For an unknown model or device (before any work).
+    ValueError
+        For an unknown mode, no model, a model without event input or ``frames < 1``
+        (before any work).
     """
-    import torch
-
     from evvpr import energy
     from evvpr.edges.registry import load_reconstructor
+    from evvpr.inference_energy import inference_energy
     from evvpr.snn.reconstruct import SNNReconstructor
 
     for mode in modes:
@@ -372,40 +274,29 @@ def energy_report(recording: str | os.PathLike[str], *, models: Sequence[Any] = 
         if not recon.input.is_events:
             raise ValueError(f"{recon.name!r} reads {recon.input}; energy is counted for event networks")
         loaded[recon.name] = recon
+    if not loaded:
+        raise ValueError("no model given")
     recording = Path(recording)
     if frames < 1:
         raise ValueError(f"frames must be >= 1, found {frames}")
     with h5.H5Reader(recording) as reader:
         info = reader.info()
+        if times_us is not None:
+            chosen = np.asarray(times_us, np.int64)
+        else:
+            chosen = busy_windows(reader, frames, min(recon.input.dt_us for recon in loaded.values()))
         estimates: dict[str, list[Any]] = {}
         rates: dict[str, dict[str, float]] = {}
-        chosen = None
         for name, recon in loaded.items():
-            dt = recon.input.dt_us
-            if times_us is not None:
-                chosen = np.asarray(times_us, np.int64)
-            elif chosen is None:
-                chosen = _busy_windows(reader, recording, frames, dt)
-            batch = np.stack([recon.input.represent(reader.window(int(t) - dt, int(t) + dt), int(t))
-                              for t in chosen])
+            spec = recon.input
+            batch = np.stack([spec.represent(reader.window(t - spec.dt_us, t + spec.dt_us), t)
+                              for t in chosen.tolist()])
             spiking = isinstance(recon, SNNReconstructor)
-            if spiking:
-                import jax
-
-                from evvpr.snn.counts import firing_rates, layer_counts
-                from evvpr.snn.simulation import simulate
-
-                sim = simulate(recon.net, batch, key=jax.random.key(recon.seed), count=True)
-                rows = layer_counts(recon.net, batch.shape[-2:], counts=sim.counts, steps=sim.steps)
-                steps, dt_s = sim.steps, recon.net.config.dt
-                rates[name] = firing_rates(recon.net, sim.counts, sim.steps)
-            else:
-                x = torch.from_numpy(batch[:, None] if batch.ndim == 3 else batch)
-                rows = energy.count_torch(recon.model, x.float())
-                steps, dt_s = 1, 0.001
-            names = devices if devices is not None else (SPIKING_DEVICES if spiking else ("cpu", "gpu"))
-            estimates[name] = [energy.estimate(rows, device, timesteps=steps, dt=dt_s, mode=mode)
-                               for device in names for mode in modes]
+            cost = inference_energy(recon.net if spiking else recon.model, batch, devices=devices, modes=modes,
+                                    seed=recon.seed if spiking else 0)
+            estimates[name] = list(cost.estimates)
+            if cost.spiking:
+                rates[name] = cost.firing_rates_hz
     return EnergyReport(recording, (info.size.height, info.size.width), chosen, estimates, rates)
 
 
@@ -413,9 +304,27 @@ DEMO_METHODS = ("raw", "canny-aps", "evreconnet-c", "evreconnet-s")
 """What the demo evaluates: APS frames (the paper's baseline) and three edge reconstructors."""
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class DemoReport:
-    """What :func:`demo` produced."""
+    """What :func:`demo` produced.
+
+    Attributes
+    ----------
+    outdir
+        The output folder.
+    traverses
+        The world manifest's traverse summaries (:mod:`evvpr.io.manifest`).
+    edge_scores
+        Traverse name -> {"condition": ..., method: mean MS-SSIM} (:func:`score_edge_files`).
+    evaluation
+        The :class:`~evvpr.vpr.evaluate.EvaluationReport`; None with one traverse.
+    energy
+        The networks' :class:`EnergyReport` on the last traverse.
+    rerun_file
+        The rerun recording, if written.
+    seconds
+        Wall time.
+    """
 
     outdir: Path
     traverses: list[dict[str, Any]]
@@ -426,6 +335,7 @@ class DemoReport:
     seconds: float
 
     def lines(self) -> list[str]:
+        """What ``evvpr demo`` prints: the world, the edge scores, Recall@1 and energy tables."""
         out = [f"synthetic world in {self.outdir / 'world'}: {len(self.traverses)} traverses"]
         for t in self.traverses:
             out.append(f"  {t['name']:8s} {t['n_events']:>9,} events  {t['n_frames']:>3} APS frames  "
