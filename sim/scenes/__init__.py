@@ -7,8 +7,18 @@ pieces: :mod:`~sim.scenes.route` (route and street layout), :mod:`~sim.scenes.re
 :mod:`~sim.scenes.traverse` (one drive: trajectory, GPS, events, files).
 """
 
-from sim.scenes.camera import DAVIS346, ApsConfig, EdgeConfig, Intrinsics, aps_frame, auto_exposure
-from sim.scenes.camera import exposure_average, ground_truth_edges, optics, tone_map
+from sim.scenes.camera import (
+    DAVIS346,
+    ApsConfig,
+    EdgeConfig,
+    Intrinsics,
+    aps_frame,
+    auto_exposure,
+    exposure_average,
+    ground_truth_edges,
+    optics,
+    tone_map,
+)
 from sim.scenes.conditions import BRISBANE_TRAVERSES, CONDITIONS, Condition, get_condition
 from sim.scenes.render import Cars, Pose, Renderer, make_cars, rain_streaks
 from sim.scenes.route import Layout, Route, StreetSpec, make_layout, make_route

@@ -36,9 +36,18 @@ from evvpr.errors import DestinationExistsError
 from evvpr.events import Events, concatenate
 from evvpr.io.atomic import atomic_output
 from evvpr.io.source import Chunk, Frames, Gps
-from sim.scenes.camera import (DAVIS346, ApsConfig, EdgeConfig, Intrinsics, aps_frame, auto_exposure,
-                               exposure_average, fixed_pattern)
-from sim.scenes.camera import ground_truth_edges, optics
+from sim.scenes.camera import (
+    DAVIS346,
+    ApsConfig,
+    EdgeConfig,
+    Intrinsics,
+    aps_frame,
+    auto_exposure,
+    exposure_average,
+    fixed_pattern,
+    ground_truth_edges,
+    optics,
+)
 from sim.scenes.conditions import get_condition
 from sim.scenes.render import Pose, Renderer, make_cars, rain_streaks
 from sim.scenes.route import Layout, Route
