@@ -24,7 +24,6 @@ import time
 import tomllib
 from pathlib import Path
 
-
 from run import HERE, ROOT, input_norm, input_specs, places, recordings, world  # the experiment's helpers
 
 #: (presentation, bin duration s, steps per bin): the grid, the shipped setting among it.

@@ -67,8 +67,16 @@ def same_pose_correlations(seed: int, size: str, places=(60.0, 120.0, 220.0)) ->
     """
     from evvpr.events import SensorSize
     from sim.pixel import preset
-    from sim.scenes import BRISBANE_TRAVERSES, Pose, Renderer, aps_frame, auto_exposure, get_condition, make_world
-    from sim.scenes import optics
+    from sim.scenes import (
+        BRISBANE_TRAVERSES,
+        Pose,
+        Renderer,
+        aps_frame,
+        auto_exposure,
+        get_condition,
+        make_world,
+        optics,
+    )
     from sim.simulator import EventSimulator
 
     world = make_world(seed, size)

@@ -20,6 +20,7 @@ from evvpr.edges.checkpoint import load_checkpoint, save_checkpoint
 from evvpr.edges.registry import SHIPPED_WEIGHTS
 from evvpr.edges.unet import UNetConfig, build_unet
 from evvpr.errors import DestinationExistsError
+from evvpr.inputs import InputSpec
 from evvpr.snn.rate import activations, rate_forward
 
 nir = pytest.importorskip("nir")
@@ -328,7 +329,7 @@ def test_nir_bad_inputs(small_net, unet_net, tmp_path):
 
 def test_cli_export_onnx_and_partial_nir(tmp_path, capsys):
     tiny = build_unet(UNetConfig(widths=(4, 8)), seed=2).eval()
-    checkpoint = save_checkpoint(tmp_path / "tiny", tiny)
+    checkpoint = save_checkpoint(tmp_path / "tiny", tiny, config={"input": InputSpec("event_image", 30_000)})
     out = tmp_path / "tiny.onnx"  # traced at 20x24, a multiple of 4: no padding there, yet it must run at 33x17
     assert cli.main(["export", str(checkpoint), str(out), "--format", "onnx", "--size", "20x24"]) == 0
     assert f"wrote {out}: ONNX" in capsys.readouterr().out

@@ -8,7 +8,14 @@ import torch
 
 from evvpr.errors import EvvprError
 from evvpr.metrics.ssim import (
-    ImageShapeError, MSSSIM, WANG_2003_WEIGHTS, ms_ssim, ms_ssim_jax, ms_ssim_min_size, ssim, ssim_jax,
+    MSSSIM,
+    WANG_2003_WEIGHTS,
+    ImageShapeError,
+    ms_ssim,
+    ms_ssim_jax,
+    ms_ssim_min_size,
+    ssim,
+    ssim_jax,
 )
 
 pytorch_msssim = pytest.importorskip("pytorch_msssim")

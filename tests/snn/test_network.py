@@ -211,8 +211,8 @@ def test_bad_input(small_net):
 
 def test_load_reconstructor_routes_snn_checkpoints_by_path():
     from evvpr.edges.registry import SHIPPED_WEIGHTS, load_reconstructor
-    from evvpr.snn.reconstruct import SNNReconstructor
     from evvpr.snn.checkpoint import SNN_FORMAT
+    from evvpr.snn.reconstruct import SNNReconstructor
 
     path = SHIPPED_WEIGHTS.with_name("evreconnet_s")
     assert SNN_FORMAT == "evvpr-snn-checkpoint"  # the name evvpr.edges.registry routes on

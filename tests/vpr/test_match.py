@@ -81,9 +81,8 @@ def test_bad_input():
 # ======================================================= the evaluation, end to end
 @pytest.fixture(scope="module")
 def mini_world(tmp_path_factory):
-    from sim.scenes import WorldSpec, synth
-
     from evvpr.vpr.datasets import synthetic_traverses
+    from sim.scenes import WorldSpec, synth
 
     spec = WorldSpec(route_m=220.0, place_spacing_m=20.0, window_us=4000, warmup_us=2000, render_hz=500.0,
                      gps_hz=10.0, conditions=("sunset1", "daytime"))
@@ -164,7 +163,6 @@ def test_evaluate_bad_input(mini_world, tmp_path):
     from evvpr.errors import RegistryError, SensorSizeError
     from evvpr.vpr.datasets import SamplingConfig, TraverseError
     from evvpr.vpr.evaluate import evaluate
-
     from tests.vpr.test_datasets import recording
 
     db = mini_world["sunset1"]
