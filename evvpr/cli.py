@@ -340,20 +340,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     add_input_options(p)
 
-    from evvpr.represent import REPRESENTATIONS, RepresentConfig
+    from evvpr.inputs import SHIPPED_INPUT
+    from evvpr.represent import REPRESENTATIONS
 
+    shipped = SHIPPED_INPUT.represent_config()
     p = add("represent", _cmd_represent, "event images, tensors, voxel grids ... at sample times of a recording")
     p.add_argument("input", help="evvpr HDF5 recording")
     p.add_argument("output", help="output .h5 or .npz")
-    p.add_argument("--kind", choices=REPRESENTATIONS.names(), default=RepresentConfig.kind,
+    p.add_argument("--kind", choices=REPRESENTATIONS.names(), default=shipped.kind,
                    help="; ".join(f"{s.name}: {s.description}" for s in REPRESENTATIONS))
     when = p.add_mutually_exclusive_group(required=True)
     when.add_argument("--times", metavar="FILE|gps", help="sample times from a text file, or the GPS fixes")
     when.add_argument("--every", metavar="DURATION", help="regular sample times, e.g. 1s or 250ms")
-    p.add_argument("--dt", default=f"{RepresentConfig.dt_us / 1e6:g}s", metavar="DURATION",
-                   help=f"window half-width (default {RepresentConfig.dt_us / 1e6:g} s, the shipped models')")
-    p.add_argument("--bins", type=int, default=RepresentConfig.bins,
-                   help=f"time bins of the tensors and voxel (default {RepresentConfig.bins})")
+    p.add_argument("--dt", default=f"{shipped.dt_us / 1e6:g}s", metavar="DURATION",
+                   help=f"window half-width (default {shipped.dt_us / 1e6:g} s, the shipped networks')")
+    p.add_argument("--bins", type=int, default=shipped.bins,
+                   help=f"time bins of the tensors and voxel (default {shipped.bins}, the shipped networks')")
     p.add_argument("--tau", default="50ms", metavar="DURATION", help="time-surface decay (default 50 ms)")
     p.add_argument("--voxel-normalize", action="store_true", help="standardise voxel grids as E2VID does")
     p.add_argument("--times-unit", choices=["auto", "s", "us"], default="auto", help="unit of the times file")

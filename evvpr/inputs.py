@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from evvpr.events import Events, SensorSize
+from evvpr.represent import RepresentConfig, represent
 
 __all__ = ["EVENT_INPUT_KINDS", "INPUT_KINDS", "REPRESENTATION_OF", "SHIPPED_INPUT", "InputSpec", "window_change"]
 
@@ -96,18 +97,14 @@ class InputSpec:
         """Shape (C, H, W) of one input on a sensor of ``size``."""
         return (self.channels, *size.shape)
 
-    def represent_config(self):
+    def represent_config(self) -> RepresentConfig:
         """The :class:`~evvpr.represent.RepresentConfig` that computes this input."""
-        from evvpr.represent import RepresentConfig
-
         if not self.is_events:
             raise ValueError("an 'aps' input is read from frames, not computed from events")
         return RepresentConfig(kind=REPRESENTATION_OF[self.kind], dt_us=self.dt_us, bins=self.bins)
 
     def represent(self, events: Events, t_us: int) -> np.ndarray:
         """The input of the window centred at ``t_us``: float32 (C, H, W)."""
-        from evvpr.represent import represent
-
         array = represent(events, t_us, self.represent_config())
         return array.reshape(self.channels, *array.shape[-2:])
 

@@ -51,13 +51,10 @@ import numpy as np
 
 from evvpr.errors import SensorSizeError
 from evvpr.events import Events, SensorSize
-from evvpr.inputs import REPRESENTATION_OF, SHIPPED_INPUT
 from evvpr.jit import njit
 from evvpr.registry import Registry
 
 __all__ = [
-    "DEFAULT_BINS",
-    "DEFAULT_DT_US",
     "REPRESENTATIONS",
     "RepresentConfig",
     "RepresentationSpec",
@@ -78,12 +75,6 @@ __all__ = [
     "window_bounds",
 ]
 
-#: Default window half-width, microseconds: the shipped models' (30 ms,
-#: :data:`evvpr.inputs.SHIPPED_INPUT`; Ev-ReconNet used 0.1 s).
-DEFAULT_DT_US = SHIPPED_INPUT.dt_us
-#: Default number of time bins of the tensors: the shipped models' (6; Ev-ReconNet used 10).
-DEFAULT_BINS = SHIPPED_INPUT.bins
-
 _NEVER = np.iinfo(np.int64).min  # "no event yet" in per-pixel time memories
 
 
@@ -102,7 +93,7 @@ def _positive(value, name: str) -> int:
     return value
 
 
-def window_bounds(t_us: int, dt_us: int = DEFAULT_DT_US) -> tuple[int, int]:
+def window_bounds(t_us: int, dt_us: int) -> tuple[int, int]:
     """``(t_us - dt_us, t_us + dt_us)``: the half-open window centred at ``t_us``."""
     t_us, dt_us = _as_int(t_us, "t_us"), _positive(dt_us, "dt_us")
     return t_us - dt_us, t_us + dt_us
@@ -328,7 +319,7 @@ def standardize_image(image: np.ndarray) -> np.ndarray:
     return ((a - mean) / std).astype(np.float32)
 
 
-def event_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> np.ndarray:
+def event_image(events: Events, t_us: int, *, dt_us: int) -> np.ndarray:
     """Ev-ReconNet's event image: the CNN input.
 
     Per pixel ``|count_on - count_off|`` of the events in ``[t_us - dt_us, t_us + dt_us)``,
@@ -343,7 +334,7 @@ def event_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> np.
     t_us
         Sample time, microseconds.
     dt_us
-        Half-width of the window, microseconds (default :data:`DEFAULT_DT_US`, 30 ms).
+        Half-width of the window, microseconds.
 
     Returns
     -------
@@ -354,7 +345,7 @@ def event_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> np.
     return standardize_image(np.abs(signed_count_image(events, t0_us=t0, t1_us=t1)))
 
 
-def polarity_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> np.ndarray:
+def polarity_image(events: Events, t_us: int, *, dt_us: int) -> np.ndarray:
     """The event image with its polarities apart: a two-channel CNN input.
 
     Per pixel the OFF (channel 0) and ON (channel 1) counts of the events in
@@ -369,7 +360,7 @@ def polarity_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> 
     t_us
         Sample time, microseconds.
     dt_us
-        Half-width of the window, microseconds (default :data:`DEFAULT_DT_US`, 30 ms).
+        Half-width of the window, microseconds.
 
     Returns
     -------
@@ -380,7 +371,7 @@ def polarity_image(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US) -> 
     return standardize_image(polarity_histogram(events, t0_us=t0, t1_us=t1))
 
 
-def event_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bins: int = DEFAULT_BINS) -> np.ndarray:
+def event_tensor(events: Events, t_us: int, *, dt_us: int, bins: int) -> np.ndarray:
     """Ev-ReconNet's event tensor: the SNN input.
 
     The window ``[t_us - dt_us, t_us + dt_us)`` is cut into ``bins`` equal bins of
@@ -396,9 +387,9 @@ def event_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bins:
     t_us
         Sample time, microseconds.
     dt_us
-        Half-width of the window, microseconds (default :data:`DEFAULT_DT_US`, 30 ms).
+        Half-width of the window, microseconds.
     bins
-        Number of time bins ``T`` (default :data:`DEFAULT_BINS`, 6).
+        Number of time bins ``T``.
 
     Returns
     -------
@@ -422,7 +413,7 @@ def _peak_to_255(counts: np.ndarray) -> np.ndarray:
     return (counts * 255.0 / peak).astype(np.float32)
 
 
-def polarity_tensor(events: Events, t_us: int, *, dt_us: int = DEFAULT_DT_US, bins: int = DEFAULT_BINS) -> np.ndarray:
+def polarity_tensor(events: Events, t_us: int, *, dt_us: int, bins: int) -> np.ndarray:
     """The event tensor with its polarities apart: the SNN input of a network that
     takes :func:`polarity_image`.
 
@@ -548,21 +539,20 @@ class RepresentConfig:
         A name in :data:`REPRESENTATIONS` (``image``, ``tensor``, ``voxel``,
         ``signed``, ``polarity``, ``timesurface``, ...).
     dt_us
-        Half-width of the window, microseconds (Ev-ReconNet: 100 000, i.e. 0.1 s).
+        Half-width of the window, microseconds (Ev-ReconNet: 100 000, i.e. 0.1 s; the
+        shipped networks: :data:`evvpr.inputs.SHIPPED_INPUT`, 30 ms).
     bins
-        Time bins of the tensors and ``voxel`` (Ev-ReconNet: 10).
-
-    The defaults are the shipped models' input (:data:`evvpr.inputs.SHIPPED_INPUT`):
-    the polarity tensor of ``t ± 30 ms`` in 6 bins.
+        Time bins of the tensors and ``voxel`` (Ev-ReconNet: 10; the shipped networks: 6);
+        ignored by the other kinds.
     tau_us
         Decay time constant of ``timesurface``, microseconds.
     voxel_normalize
         For ``voxel``: standardise the nonzero entries as E2VID does.
     """
 
-    kind: str = REPRESENTATION_OF[SHIPPED_INPUT.kind]
-    dt_us: int = DEFAULT_DT_US
-    bins: int = DEFAULT_BINS
+    kind: str
+    dt_us: int
+    bins: int
     tau_us: int = 50_000
     voxel_normalize: bool = False
 
@@ -749,22 +739,19 @@ for _spec in (
 del _spec
 
 
-def represent(events: Events, t_us: int, config: RepresentConfig | None = None) -> np.ndarray:
-    """The representation ``config.kind`` (default: the shipped models' polarity tensor) of the window
-    centred at ``t_us``."""
-    config = RepresentConfig() if config is None else config
+def represent(events: Events, t_us: int, config: RepresentConfig) -> np.ndarray:
+    """The representation ``config.kind`` of the window centred at ``t_us``."""
     return config.spec.compute(events, _as_int(t_us, "t_us"), config)
 
 
 def represent_batch(
-    events: Events, times_us: Sequence[int] | np.ndarray, config: RepresentConfig | None = None
+    events: Events, times_us: Sequence[int] | np.ndarray, config: RepresentConfig
 ) -> np.ndarray:
     """One representation per sample time, stacked: float32 (N, *config.shape(size)).
 
     ``events`` is in memory; to stream windows from a file use
     :func:`evvpr.sampling.represent_recording`.
     """
-    config = RepresentConfig() if config is None else config
     spec = config.spec
     times = np.asarray(times_us)
     if times.size and not np.issubdtype(times.dtype, np.integer):

@@ -23,7 +23,7 @@ import numpy as np
 
 from evvpr.errors import EventFormatError
 from evvpr.events import Events
-from evvpr.represent import DEFAULT_DT_US, RepresentConfig, window_bounds
+from evvpr.represent import RepresentConfig, window_bounds
 
 __all__ = [
     "RepresentReport",
@@ -162,7 +162,7 @@ def resolve_sample_times(
     *,
     times: str | os.PathLike[str] | None = None,
     every: str | int | None = None,
-    dt_us: int = DEFAULT_DT_US,
+    dt_us: int,
     unit: Literal["auto", "s", "us"] = "auto",
     relative: bool = False,
     full_windows: bool = True,
@@ -222,7 +222,7 @@ class _Windowed(Protocol):
 
 
 def iter_windows(
-    source: _Windowed, times_us: Sequence[int] | np.ndarray, *, dt_us: int = DEFAULT_DT_US
+    source: _Windowed, times_us: Sequence[int] | np.ndarray, *, dt_us: int
 ) -> Iterator[Events]:
     """The events of ``[t - dt_us, t + dt_us)`` for each sample time, one window at a time.
 

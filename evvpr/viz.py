@@ -499,7 +499,7 @@ def record(
     traverses = _traverses(recordings, summary)
     if sampling is None:
         sampling = SamplingConfig() if summary is None else SamplingConfig.from_dict(summary["settings"]["sampling"])
-    representation = representation or RepresentConfig(kind="image", dt_us=sampling.place_dt_us)
+    representation = representation or RepresentConfig(kind="image", dt_us=sampling.place_dt_us, bins=1)
     edge_files = _edge_files(traverses, edges, folder)
     places = {name: place_samples(t, sampling) for name, t in traverses.items()}
     gps = {name: read_gps(t.path) for name, t in traverses.items()}

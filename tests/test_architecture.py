@@ -26,8 +26,7 @@ entry points  evvpr.pipeline, evvpr.cli, evvpr.__main__,           all; sim and 
 ============  ==================================================  ==========================================
 
 Within a layer any direction is allowed, but the graph of units has no cycle, of
-module-level imports nor of all imports together (but for the cycles listed in
-``KNOWN_CYCLES``, to be removed). So the core of evvpr (every
+module-level imports nor of all imports together. So the core of evvpr (every
 layer but the simulator and converters) never imports sim or converters; only the
 entry points do, inside the functions that build a world (``evvpr demo``,
 ``evvpr synth``, ``evvpr simulate``, the experiments' worlds) or convert and export
@@ -71,9 +70,6 @@ ALLOWED: dict[str, tuple[str, ...]] = {
 OPTIONAL = ("sim", "sim.scenes", "converters")
 #: Modules that are units of their own, not of their package.
 OWN_UNITS = ("evvpr.vpr.experiment",)
-#: Cycles closed by function-level imports, not yet removed (units of each, sorted): ``represent``
-#: takes its defaults from ``inputs.SHIPPED_INPUT``, and ``InputSpec.represent`` calls ``represent``.
-KNOWN_CYCLES = {("evvpr.inputs", "evvpr.represent")}
 LAYER_OF = {unit: layer for layer, units in LAYERS.items() for unit in units}
 
 
@@ -300,10 +296,9 @@ def test_no_import_cycle_among_units(repository):
     assert [describe(c, edges) for c in cycles(edges)] == []
 
 
-def test_function_level_imports_close_only_the_known_cycles(repository):
+def test_function_level_imports_close_no_cycle(repository):
     edges = repository["all"]
-    found = cycles(edges)
-    assert {tuple(sorted(set(c))) for c in found} == KNOWN_CYCLES, "\n".join(describe(c, edges) for c in found)
+    assert [describe(c, edges) for c in cycles(edges)] == []
 
 
 def test_imports_follow_the_layers(repository):

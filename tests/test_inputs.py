@@ -91,11 +91,17 @@ def test_represent_equals_the_representation_functions():
     np.testing.assert_array_equal(InputSpec("polarity_tensor", dt, 4).represent(events, t)[3], tensor[1, 1])
 
 
-def test_the_represent_defaults_are_the_shipped_input():
+def test_evvpr_represent_defaults_to_the_shipped_input(tmp_path):
+    from evvpr.cli import build_parser
+
     events = make_events(4000, SensorSize(9, 13), rate_hz=1e5, seed=1)
     assert SHIPPED_INPUT == InputSpec("polarity_tensor", 30_000, 6)
-    assert RepresentConfig() == SHIPPED_INPUT.represent_config()
-    np.testing.assert_array_equal(represent(events, 20_000).reshape(12, 9, 13), SHIPPED_INPUT.represent(events, 20_000))
+    args = build_parser().parse_args(["represent", "in.h5", "out.h5", "--every", "1s"])
+    assert (args.kind, args.dt, args.bins) == ("polarity-tensor", "0.03s", 6)
+    config = RepresentConfig(kind=args.kind, dt_us=30_000, bins=args.bins)
+    assert config == SHIPPED_INPUT.represent_config()
+    np.testing.assert_array_equal(represent(events, 20_000, config).reshape(12, 9, 13),
+                                  SHIPPED_INPUT.represent(events, 20_000))
 
 
 def test_both_shipped_checkpoints_declare_the_shipped_input():

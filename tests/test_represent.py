@@ -330,19 +330,21 @@ def test_coordinates_outside_the_sensor_raise_with_the_index():
 def test_bad_options_raise():
     ev = make_events(10, SensorSize(3, 3))
     with pytest.raises(TypeError):
-        event_image(ev, 1.5)
+        event_image(ev, 1.5, dt_us=10)
+    with pytest.raises(TypeError):
+        event_image(ev, 0)  # the window is always given
     with pytest.raises(ValueError):
-        event_tensor(ev, 0, bins=0)
+        event_tensor(ev, 0, dt_us=10, bins=0)
     with pytest.raises(ValueError):
-        event_tensor(ev, 0, dt_us=0)
+        event_tensor(ev, 0, dt_us=0, bins=2)
     with pytest.raises(ValueError):
         bin_edges(5, 5, 2)
     with pytest.raises(ValueError):
-        RepresentConfig(bins=-1)
+        RepresentConfig("tensor", dt_us=10, bins=-1)
     with pytest.raises(RegistryError, match="available: image, tensor"):
-        represent(ev, 0, RepresentConfig(kind="nope"))
+        represent(ev, 0, RepresentConfig(kind="nope", dt_us=10, bins=1))
     with pytest.raises(TypeError):
-        represent_batch(ev, np.array([0.5]), RepresentConfig())
+        represent_batch(ev, np.array([0.5]), RepresentConfig("tensor", dt_us=10, bins=2))
 
 
 # -------------------------------------------------------------- registry

@@ -107,16 +107,16 @@ def test_resolve_sample_times(recording, tmp_path):
     every = resolve_sample_times(path, every="100ms", dt_us=50_000)
     np.testing.assert_array_equal(every, regular_times(t_first, t_last + 1, 100_000, margin_us=50_000))
     assert every[0] - 50_000 >= t_first and every[-1] + 50_000 <= t_last + 1
-    assert resolve_sample_times(path, every=100_000, full_windows=False)[0] == t_first
-    np.testing.assert_array_equal(resolve_sample_times(path, times="gps"), gps_t)
+    assert resolve_sample_times(path, every=100_000, dt_us=50_000, full_windows=False)[0] == t_first
+    np.testing.assert_array_equal(resolve_sample_times(path, times="gps", dt_us=50_000), gps_t)
     listed = tmp_path / "times.txt"
     listed.write_text("0.0\n0.25\n")
-    np.testing.assert_array_equal(resolve_sample_times(path, times=listed, relative=True), [t_first, t_first + 250_000])
-    np.testing.assert_array_equal(resolve_sample_times(path, times=listed), [0, 250_000])
+    np.testing.assert_array_equal(resolve_sample_times(path, times=listed, dt_us=50_000, relative=True), [t_first, t_first + 250_000])
+    np.testing.assert_array_equal(resolve_sample_times(path, times=listed, dt_us=50_000), [0, 250_000])
     with pytest.raises(ValueError):
-        resolve_sample_times(path)
+        resolve_sample_times(path, dt_us=50_000)
     with pytest.raises(ValueError):
-        resolve_sample_times(path, times=listed, every="1s")
+        resolve_sample_times(path, times=listed, every="1s", dt_us=50_000)
 
 
 def test_gps_times_need_gps(tmp_path):
@@ -124,7 +124,7 @@ def test_gps_times_need_gps(tmp_path):
     with H5Writer(path, SIZE) as w:
         w.append(make_events(100, SIZE))
     with pytest.raises(EventFormatError, match="gps"):
-        resolve_sample_times(path, times="gps")
+        resolve_sample_times(path, times="gps", dt_us=50_000)
 
 
 # --------------------------------------------------------------- windows

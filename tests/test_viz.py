@@ -173,7 +173,7 @@ def test_record_recordings_without_evaluation_bounded(world, tmp_path):
     from evvpr.represent import RepresentConfig
 
     dst = record(tmp_path / "w.rrd", [world["folder"]], sampling=SamplingConfig(at="frames"), max_places=3,
-                 max_events=5, representation=RepresentConfig(kind="signed", dt_us=50_000))
+                 max_events=5, representation=RepresentConfig(kind="signed", dt_us=50_000, bins=1))
     store = read_rrd(dst)
     for name in ("sunset1", "daytime"):
         for entity in ("events/image", "events/points", "frame", "edges/gt"):
