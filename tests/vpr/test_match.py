@@ -133,7 +133,7 @@ def test_evaluate_writes_tables_figures_and_consistent_scores(mini_world, tmp_pa
         assert (out / "daytime" / name).stat().st_size > 0, name
     assert (out / "edges" / "canny-aps" / "daytime.h5").is_file()
     stored = json.loads((out / "daytime" / "recall.json").read_text())
-    rows = list(csv.DictReader(open(out / "daytime" / "recall.csv")))
+    rows = list(csv.DictReader((out / "daytime" / "recall.csv").read_text().splitlines()))
     assert [r["method"] for r in rows] == ["raw", "canny-aps", "gt-edges"]
     db_xy, q_xy = report.places["sunset1"], report.places["daytime"]
     assert db_xy["n_places"] == q_xy["n_places"] == 8
