@@ -75,7 +75,7 @@ def snntorch_network(net, model):
     from evvpr.snn.ops import Concat, Conv, ConvTranspose, CropTo, Neurons, PadTo, Pool
 
     cfg = net.config
-    a = float(np.exp(-cfg.dt / cfg.synapse_tau))
+    a = float(np.exp(-cfg.step_s / cfg.synapse_tau))
     scales = {k: float(v) for k, v in net.scales.items()}
     neurons = {op.name: snntorch.Leaky(beta=1.0, threshold=1.0, reset_mechanism="subtract") for op in net.neuron_ops}
 
@@ -87,8 +87,8 @@ def snntorch_network(net, model):
             elif isinstance(op, Neurons):
                 s = scales[op.name]
                 mem, syn = state[op.name]
-                spk, mem = neurons[op.name](F.relu(bufs[op.src] * s) * cfg.dt, mem)
-                syn = a * syn + (1 - a) * (spk / (s * cfg.dt))
+                spk, mem = neurons[op.name](F.relu(bufs[op.src] * s) * cfg.step_s, mem)
+                syn = a * syn + (1 - a) * (spk / (s * cfg.step_s))
                 state[op.name] = (mem, syn)
                 out = syn
             elif isinstance(op, Pool):
@@ -122,7 +122,7 @@ def snntorch_network(net, model):
         with torch.set_grad_enabled(grad):
             state = init(bins[0])
             readout = torch.zeros(())  # takes the output's shape (1, 1, H, W) at the first step
-            ra = float(np.exp(-cfg.dt / cfg.readout.tau))
+            ra = float(np.exp(-cfg.step_s / cfg.readout.tau))
             for x in bins:
                 acc = 0.0
                 for _ in range(steps_per_bin):
@@ -192,7 +192,7 @@ def main() -> None:
     else:
         model = build_unet(UNetConfig(), seed=0)
     model.eval()
-    net = convert(model, ConvertConfig(bins=args.bins, steps_per_bin=args.steps))
+    net = convert(model, ConvertConfig(presented_bins=args.bins, steps_per_bin=args.steps))
     h, w = 260, 346
     rng = np.random.default_rng(0)
     counts = rng.poisson(0.3, (1, args.bins * net.in_channels, h, w)).astype(np.float32)
@@ -222,7 +222,7 @@ def main() -> None:
     quiet_gap = float(np.abs(np.asarray(quiet) - snnt(bins_t * 0.05, args.steps).numpy()).max())
     # and on a small U-Net with zero biases (random weights), 16x16, 30 steps per bin
     small = build_unet(UNetConfig(widths=(4, 8)), seed=0).eval()
-    small_net = convert(small, ConvertConfig(bins=2, steps_per_bin=30))
+    small_net = convert(small, ConvertConfig(presented_bins=2, steps_per_bin=30))
     xs = prepare_input(small_net, rng.poisson(0.3, (1, 2, 16, 16)).astype(np.float32) * 100)
     small_jax = np.asarray(simulate(small_net, xs, key=None, prepared=True).logits)
     small_torch = snntorch_network(small_net, small)(

@@ -13,7 +13,7 @@ network op                       NIR nodes
 ===============================  =================================================
 network input                    ``Input`` ``(C, H, W)``: the normalised bins
                                  (:func:`~evvpr.snn.presentation.prepare_input`), each
-                                 held for ``steps_per_bin * dt`` s; the
+                                 held for ``steps_per_bin * step_s`` s; the
                                  normalisation is not part of the graph
 :class:`Conv`                    ``Conv2d``: weight OIHW (HWIO transposed), bias,
                                  stride, symmetric padding, dilation; ``groups > 1``
@@ -73,8 +73,8 @@ What is lost even where a node exists (:attr:`NIRExport.notes` says which applie
   a NIR graph has no initial state.
 - The readout rule (the mean of the readout synapse over each bin's steps, the last
   bin's value being the inference) and the presentation of bins are not NIR nodes;
-  the graph's metadata records them (``readout_rule``, ``steps_per_bin``, ``dt``,
-  ``input_norm``, ``presentation``).
+  the graph's metadata records them (``readout_rule``, ``steps_per_bin``, ``step_s``,
+  ``presented_bins``, ``input_norm``, ``presentation``).
 """
 
 from __future__ import annotations
@@ -475,8 +475,8 @@ def _model_notes(config, params, done, program) -> list[str]:
     notes.append("initial voltages: evvpr draws them uniform in [0, 1) (simulate(key=...)); NIR has no initial state")
     notes.append(
         f"the Input takes the normalised event-tensor bins (prepare_input, input_norm = {config.input_norm!r}, "
-        f"presentation = {getattr(config, 'presentation', 'bins')!r}), each held for steps_per_bin * dt = "
-        f"{config.steps_per_bin} x {config.dt:g} s; the normalisation, the "
+        f"presentation = {getattr(config, 'presentation', 'bins')!r}), each held for steps_per_bin * step_s = "
+        f"{config.steps_per_bin} x {config.step_s:g} s; the normalisation, the "
         f"presentation and the readout rule ({config.readout.rule!r} over each bin, the last bin's value is the "
         "inference) are not NIR nodes (the graph's metadata records them)")
     return notes
@@ -491,9 +491,9 @@ def _graph_metadata(net, h, w, input_shape, unsupported, skipped) -> dict[str, A
         "source": "evvpr.snn.network.Network",
         "neuron": config.neuron,
         "synapse_tau": float(config.synapse_tau),
-        "dt": float(config.dt),
+        "step_s": float(config.step_s),
         "steps_per_bin": int(config.steps_per_bin),
-        "bins": int(config.bins),
+        "presented_bins": int(config.presented_bins),
         "readout_tau": float(config.readout.tau),
         "readout_rule": str(config.readout.rule),
         "input_norm": config.input_norm,

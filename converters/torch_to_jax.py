@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from converters.registry import CONVERTERS, ConversionError, LayerConverter, qualified_name
-from evvpr.snn.neurons import DT
+from evvpr.snn.neurons import STEP_S
 from evvpr.snn.run import Readout
 
 __all__ = ["Builder", "ConvertConfig", "conv_transpose_weight", "conv_weight", "convert", "convert_checkpoint"]
@@ -69,7 +69,7 @@ class ConvertConfig:
         :func:`converters.normalize.data_scales`).
     percentile
         Percentile of ``"data"`` normalisation (default 99.9).
-    steps_per_bin, bins, dt, readout, input_norm, input_scale, presentation
+    steps_per_bin, presented_bins, step_s, readout, input_norm, input_scale, presentation
         How the network is presented event tensors, see
         :class:`~evvpr.snn.network.SNNConfig`.
     pool
@@ -84,8 +84,8 @@ class ConvertConfig:
     normalization: str = "scalar"
     percentile: float = 99.9
     steps_per_bin: int = 10
-    bins: int = 10
-    dt: float = DT
+    presented_bins: int = 10
+    step_s: float = STEP_S
     readout: Readout = Readout(tau=0.010, rule="mean")
     input_norm: str = "standardize"
     input_scale: float = 1.0
@@ -102,8 +102,8 @@ class ConvertConfig:
 
         return SNNConfig(
             neuron=self.neuron, neuron_params=tuple(self.neuron_params), synapse_tau=float(self.synapse_tau),
-            dt=float(self.dt), steps_per_bin=self.steps_per_bin, bins=self.bins, readout=self.readout,
-            input_norm=self.input_norm, input_scale=float(self.input_scale),
+            step_s=float(self.step_s), steps_per_bin=self.steps_per_bin, presented_bins=self.presented_bins,
+            readout=self.readout, input_norm=self.input_norm, input_scale=float(self.input_scale),
             presentation=self.presentation, max_rate=float(self.max_rate),
             normalization=self.normalization, percentile=float(self.percentile),
         )

@@ -109,7 +109,7 @@ def inference_energy(network: Any, batch: np.ndarray, *, devices: Sequence[str] 
 
         run = simulate(network, batch, key=jax.random.key(seed), count=True)
         layers = layer_counts(network, batch.shape[-2:], counts=run.counts, steps=run.steps)
-        timesteps, dt_s, rates = run.steps, network.config.dt, firing_rates(network, run.counts, run.steps)
+        timesteps, dt_s, rates = run.steps, network.config.step_s, firing_rates(network, run.counts, run.steps)
         default = SPIKING_DEVICES
     estimates = tuple(energy.estimate(layers, device, timesteps=timesteps, dt=dt_s, mode=mode)
                       for device in (default if devices is None else devices) for mode in modes)

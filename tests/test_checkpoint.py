@@ -142,7 +142,7 @@ def snn_checkpoint(tmp_path_factory):
     from evvpr.snn.checkpoint import save_network
 
     cnn = build_unet(UNetConfig(widths=(4,), in_channels=2), seed=0).eval()
-    net = convert(cnn, ConvertConfig(bins=3, steps_per_bin=1))
+    net = convert(cnn, ConvertConfig(presented_bins=3, steps_per_bin=1))
     path = tmp_path_factory.mktemp("snn") / "snn"
     save_network(path, net, config={"input": InputSpec("polarity_tensor", 9_000, 3)})
     return path
@@ -165,6 +165,39 @@ def test_load_reconstructor_dispatches_checkpoints_by_their_format(snn_checkpoin
     descriptor, _ = build_netvlad_small(input_size=(16, 16)).save(tmp_path / "netvlad")
     with pytest.raises(CheckpointError, match="format 'evvpr-vpr-checkpoint' is not one of a reconstructor's"):
         load_reconstructor(descriptor)
+
+
+def test_an_snn_checkpoint_with_the_earlier_dt_and_bins_keys_loads_to_the_same_config(snn_checkpoint, tmp_path):
+    """``SNNConfig`` once stored its step as ``dt`` and its presented bins as ``bins``
+    (the shipped ``evreconnet_s.json`` does): such a checkpoint loads to the config it
+    was saved from, and is saved again with ``step_s`` and ``presented_bins``."""
+    from evvpr.snn.checkpoint import load_network, save_network
+    from evvpr.snn.network import SNNConfig
+
+    net, document = load_network(snn_checkpoint)
+    assert {"step_s", "presented_bins"} <= set(document["snn"]) and not {"dt", "bins"} & set(document["snn"])
+    old = dict(document)
+    old["snn"] = {("dt" if k == "step_s" else "bins" if k == "presented_bins" else k): v
+                  for k, v in document["snn"].items()}
+    paths = checkpoint_paths(tmp_path / "old")
+    paths[0].write_bytes(checkpoint_paths(snn_checkpoint)[0].read_bytes())
+    paths[1].write_text(json.dumps(old))
+    loaded, _ = load_network(paths[0])
+    assert loaded.config == net.config and loaded.config.presented_bins == 3
+    assert loaded.config.step_s == net.config.step_s == 0.001
+    assert SNNConfig.from_dict(old["snn"]) == SNNConfig.from_dict(document["snn"]) == net.config
+    _, again = load_network(save_network(tmp_path / "again", loaded))
+    assert again["snn"] == document["snn"]
+    with pytest.raises(ValueError, match="'dt' and 'step_s' are the same setting"):
+        SNNConfig.from_dict({**document["snn"], "dt": 0.001})
+
+    from evvpr.snn.reconstruct import SHIPPED_WEIGHTS
+
+    shipped = json.loads(checkpoint_paths(SHIPPED_WEIGHTS)[1].read_text())["snn"]
+    assert (shipped["dt"], shipped["bins"]) == (0.02, 10) and "step_s" not in shipped  # the file as shipped
+    config = load_reconstructor("evreconnet-s").net.config
+    assert (config.step_s, config.presented_bins, config.steps_per_bin, config.presentation) == (0.02, 10, 1, "static")
+    assert config == SNNConfig.from_dict(shipped)
 
 
 def test_evreconnet_s_is_registered_once_and_lazily():

@@ -40,7 +40,7 @@ def test_a_cnn_is_costed_from_one_forward_pass(batch):
 def test_a_spiking_network_is_costed_from_its_simulated_spikes(batch):
     snn = load_reconstructor("evreconnet-s").with_steps_per_bin(1)
     cost = inference_energy(snn.net, batch, seed=snn.seed)
-    assert cost.spiking and cost.timesteps == snn.net.config.bins and cost.dt_s == snn.net.config.dt
+    assert cost.spiking and cost.timesteps == snn.net.config.presented_bins and cost.dt_s == snn.net.config.step_s
     assert all(r > 0 for r in cost.firing_rates_hz.values())
     assert cost.mean_firing_rate_hz == pytest.approx(np.mean(list(cost.firing_rates_hz.values())))
     by = {(e.device.name, e.mode): e for e in cost.estimates}

@@ -12,9 +12,9 @@ simulation in time (:mod:`evvpr.snn.simulation`) and its energy counts (:mod:`ev
 """
 
 from evvpr.snn.neurons import (
-    DT,
     LIF,
     NEURONS,
+    STEP_S,
     LIFParams,
     LIFRate,
     LIFState,
@@ -30,9 +30,9 @@ from evvpr.snn.run import Readout, RunResult, count_spikes, neuron_cell, run
 from evvpr.snn.synapses import Lowpass, LowpassParams, LowpassState, lowpass_filt
 
 __all__ = [
-    "DT",
     "LIF",
     "NEURONS",
+    "STEP_S",
     "LIFParams",
     "LIFRate",
     "LIFState",

@@ -24,7 +24,7 @@ __all__ = ["firing_rates", "layer_counts"]
 
 def firing_rates(net: Network, counts: Mapping[str, Any], steps: int) -> dict[str, float]:
     """Mean firing rate, Hz, of each neuron op over a run of ``steps`` steps (mean over the batch)."""
-    seconds = steps * net.config.dt
+    seconds = steps * net.config.step_s
     return {op.name: float(np.mean(np.asarray(counts["spikes/" + op.name]))) / seconds for op in net.neuron_ops}
 
 
@@ -44,7 +44,7 @@ def layer_counts(net: Network, image_size: tuple[int, int], *, counts: Mapping[s
     h, w = int(image_size[0]), int(image_size[1])
     x = jax.ShapeDtypeStruct((1, h, w, _in_channels(net)), jnp.float32)
     shapes = {k: v.shape for k, v in jax.eval_shape(lambda n, v: _activations(n, v), net, x).items()}
-    seconds = None if steps is None else steps * net.config.dt
+    seconds = None if steps is None else steps * net.config.step_s
 
     def chw(shape):
         return (int(shape[3]), int(shape[1]), int(shape[2]))

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evvpr.errors import EvvprError
-from evvpr.snn.neurons import DT, NEURONS, NeuronModel
+from evvpr.snn.neurons import NEURONS, STEP_S, NeuronModel
 from evvpr.snn.ops import LINEAR, Neurons, Op, _source_map
 from evvpr.snn.run import Readout
 
@@ -44,6 +44,9 @@ __all__ = ["PRESENTATIONS", "Network", "SNNConfig", "TensorShapeError", "check_f
 
 PRESENTATIONS = ("bins", "cumulative", "static")
 """What each presented bin holds (:attr:`SNNConfig.presentation`)."""
+
+_OLD_KEYS = {"dt": "step_s", "bins": "presented_bins"}
+"""Keys of :meth:`SNNConfig.to_dict` before the rename (shipped checkpoints store them)."""
 
 
 class TensorShapeError(EvvprError, ValueError):
@@ -64,12 +67,17 @@ class SNNConfig:
         for LIF); gain and amplitude come from the firing-rate scales.
     synapse_tau
         Time constant of the lowpass synapse on every neuron output, s (0: none).
-    dt
-        Time step, s.
+    step_s
+        Simulation time step, s (Nengo's ``dt``).
     steps_per_bin
-        Steps each input bin is held.
-    bins
-        Number of bins ``T`` the network takes.
+        Steps of ``step_s`` each presented bin is held.
+    presented_bins
+        Number of bins ``T`` presented one after another, each held for
+        ``steps_per_bin`` steps. Under ``presentation = "bins"`` or ``"cumulative"``
+        these are the time bins of the event tensor the network takes (its input's
+        :attr:`~evvpr.inputs.InputSpec.bins`); under ``"static"`` the network's
+        input, whatever time bins it has, is shown ``presented_bins`` times (the
+        presentation lasts ``presented_bins * steps_per_bin`` steps).
     readout
         Output synapse and readout rule.
     input_norm
@@ -102,9 +110,9 @@ class SNNConfig:
     neuron: str = "spiking_rectified_linear"
     neuron_params: tuple[tuple[str, float], ...] = ()
     synapse_tau: float = 0.010
-    dt: float = DT
+    step_s: float = STEP_S
     steps_per_bin: int = 10
-    bins: int = 10
+    presented_bins: int = 10
     readout: Readout = Readout(tau=0.010, rule="mean")
     input_norm: str = "standardize"
     input_scale: float = 1.0
@@ -123,9 +131,9 @@ class SNNConfig:
         object.__setattr__(self, "neuron_params", pairs)
         if not (math.isfinite(self.synapse_tau) and self.synapse_tau >= 0):
             raise ValueError(f"synapse_tau must be >= 0 s, found {self.synapse_tau!r}")
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"dt must be > 0 s, found {self.dt!r}")
-        for name in ("steps_per_bin", "bins"):
+        if not (math.isfinite(self.step_s) and self.step_s > 0):
+            raise ValueError(f"step_s must be > 0 s, found {self.step_s!r}")
+        for name in ("steps_per_bin", "presented_bins"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, found {value!r}")
@@ -152,9 +160,9 @@ class SNNConfig:
             "neuron": self.neuron,
             "neuron_params": dict(self.neuron_params),
             "synapse_tau": self.synapse_tau,
-            "dt": self.dt,
+            "step_s": self.step_s,
             "steps_per_bin": self.steps_per_bin,
-            "bins": self.bins,
+            "presented_bins": self.presented_bins,
             "readout": {"tau": self.readout.tau, "rule": self.readout.rule, "mean_steps": self.readout.mean_steps},
             "input_norm": self.input_norm,
             "input_scale": self.input_scale,
@@ -166,7 +174,14 @@ class SNNConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SNNConfig:
+        """The config :meth:`to_dict` wrote; also reads the earlier keys ``dt`` (``step_s``)
+        and ``bins`` (``presented_bins``) of checkpoints written before the rename."""
         d = dict(d)
+        for old, new in _OLD_KEYS.items():
+            if old in d:
+                if new in d:
+                    raise ValueError(f"{old!r} and {new!r} are the same setting; give {new!r} only")
+                d[new] = d.pop(old)
         if "neuron_params" in d and isinstance(d["neuron_params"], Mapping):
             d["neuron_params"] = tuple(d["neuron_params"].items())
         return cls(**d)
@@ -213,9 +228,9 @@ class Network:
 
     @property
     def tensor_channels(self) -> int:
-        """Channels of the tensors the network takes: ``bins x in_channels``, or
+        """Channels of the tensors the network takes: ``presented_bins x in_channels``, or
         ``in_channels`` (the CNN's input) under ``presentation = "static"``."""
-        return self.in_channels * (1 if self.config.presentation == "static" else self.config.bins)
+        return self.in_channels * (1 if self.config.presentation == "static" else self.config.presented_bins)
 
     def with_config(self, **changes: Any) -> Network:
         """The same weights under a changed :class:`SNNConfig`."""
@@ -224,7 +239,7 @@ class Network:
     def with_steps_per_bin(self, steps_per_bin: int) -> Network:
         """The same continuous-time network discretised with ``steps_per_bin`` steps per bin.
 
-        The bin duration ``dt * steps_per_bin`` is kept, so ``dt`` changes; fewer steps
+        The bin duration ``step_s * steps_per_bin`` is kept, so ``step_s`` changes; fewer steps
         are proportionally cheaper and coarser. A readout over the last ``mean_steps``
         steps keeps its share of the bin.
         """
@@ -235,7 +250,8 @@ class Network:
         if mean_steps is not None:
             mean_steps = max(1, round(mean_steps * k / old))
         readout = replace(self.config.readout, mean_steps=mean_steps)
-        return self.with_config(dt=self.config.dt * self.config.steps_per_bin / k, steps_per_bin=k, readout=readout)
+        step_s = self.config.step_s * self.config.steps_per_bin / k
+        return self.with_config(step_s=step_s, steps_per_bin=k, readout=readout)
 
     def with_scales(self, scales: Mapping[str, Any]) -> Network:
         """The same network with some firing-rate scales replaced."""

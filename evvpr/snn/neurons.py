@@ -3,9 +3,10 @@
 Each model is a :class:`NeuronModel`: a parameter tuple, a state tuple, and pure
 functions ``init_state``, ``step``, ``rates``, ``gain_bias`` and
 ``max_rates_intercepts``. Step functions have the form
-``step(x, state, params, dt) -> (output, state)``; they are jit-able, vmap-able,
-elementwise over any array shape and generic in the floating dtype (run them under
-``jax.enable_x64(True)`` for float64).
+``step(x, state, params, dt) -> (output, state)``, ``dt`` being the simulation
+step in seconds (nengo's name; :data:`STEP_S` by default, ``SNNConfig.step_s`` in a
+network); they are jit-able, vmap-able, elementwise over any array shape and generic
+in the floating dtype (run them under ``jax.enable_x64(True)`` for float64).
 
 A neuron receives the current ``J = gain * x + bias`` (dimensionless; the firing
 threshold is ``J = 1`` for LIF and ``J = 0`` for rectified-linear models). With the
@@ -52,7 +53,7 @@ from numpy.typing import ArrayLike
 from evvpr.registry import Registry
 
 __all__ = [
-    "DT",
+    "STEP_S",
     "RectifiedLinearParams",
     "LIFParams",
     "NoState",
@@ -78,8 +79,10 @@ __all__ = [
     "NEURONS",
 ]
 
-DT = 0.001
-"""Default simulation time step, in seconds (nengo's and NengoDL's)."""
+STEP_S = 0.001
+"""Default simulation time step, in seconds (nengo's and NengoDL's ``dt``; the step
+functions here take it as ``dt``, nengo's name, and :class:`~evvpr.snn.network.SNNConfig`
+as ``step_s``)."""
 
 
 # --------------------------------------------------------------------------- params
@@ -210,7 +213,7 @@ def _lif_state(shape, *, key: jax.Array | None = None, dtype=None) -> LIFState:
 # --------------------------------------------------------------------------- steps
 
 
-def relu_step(x, state: NoState, params: RectifiedLinearParams, dt: float = DT):
+def relu_step(x, state: NoState, params: RectifiedLinearParams, dt: float = STEP_S):
     """One step of :data:`RectifiedLinear`: ``amplitude * max(J, 0)``.
 
     Parameters
@@ -231,7 +234,7 @@ def relu_step(x, state: NoState, params: RectifiedLinearParams, dt: float = DT):
     return params.amplitude * jnp.maximum(0.0, _current(x, params)), state
 
 
-def spiking_relu_step(x, state: VoltageState, params: RectifiedLinearParams, dt: float = DT):
+def spiking_relu_step(x, state: VoltageState, params: RectifiedLinearParams, dt: float = STEP_S):
     """One step of :data:`SpikingRectifiedLinear` (nengo's integrate-and-fire ReLU).
 
     ``v += max(J, 0) * dt``; ``n = floor(v)`` spikes; ``v -= n``.
@@ -247,12 +250,12 @@ def spiking_relu_step(x, state: VoltageState, params: RectifiedLinearParams, dt:
     return _per_spike(params, dt, voltage.dtype) * n_spikes, VoltageState(voltage - n_spikes)
 
 
-def lif_rate_step(x, state: NoState, params: LIFParams, dt: float = DT):
+def lif_rate_step(x, state: NoState, params: LIFParams, dt: float = STEP_S):
     """One step of :data:`LIFRate`: the steady-state LIF rate of ``J``, Hz times ``amplitude``."""
     return lif_rates(x, params), state
 
 
-def lif_step(x, state: LIFState, params: LIFParams, dt: float = DT):
+def lif_step(x, state: LIFState, params: LIFParams, dt: float = STEP_S):
     """One step of :data:`LIF`, as ``nengo.LIF.step``.
 
     Parameters
@@ -386,7 +389,7 @@ def lif_max_rates_intercepts(gain: ArrayLike, bias: ArrayLike, params: LIFParams
     return max_rates, intercepts
 
 
-def spike_counts(output, params, dt: float = DT):
+def spike_counts(output, params, dt: float = STEP_S):
     """Spikes per neuron in one step from a spiking model's output (``output * dt / amplitude``).
 
     Rounded to whole spikes (the division is not exact in floating point).
@@ -414,7 +417,7 @@ class NeuronModel:
         [0, 1) from ``key`` (zeros when ``key`` is None); float32 by default, float64
         under ``jax.enable_x64(True)``.
     step
-        ``step(x, state, params, dt=DT) -> (output, state)``.
+        ``step(x, state, params, dt=STEP_S) -> (output, state)``.
     rates
         ``rates(x, params) -> Hz times amplitude``: the steady-state rate curve.
     gain_bias, max_rates_intercepts

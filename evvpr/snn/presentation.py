@@ -68,14 +68,14 @@ def _check_tensor(net: Network | SNNConfig, tensor) -> tuple[SNNConfig, jax.Arra
             raise TensorShapeError(f"the network is shown its CNN's input of {channels} channel(s) in every bin, "
                                    f"found {x.shape[1]} (shape {tuple(x.shape)})")
         x = x.astype(jnp.float32)[:, None]
-        return config, jnp.broadcast_to(x, (x.shape[0], config.bins, *x.shape[2:]))
-    if x.shape[1] != config.bins * channels:
+        return config, jnp.broadcast_to(x, (x.shape[0], config.presented_bins, *x.shape[2:]))
+    if x.shape[1] != config.presented_bins * channels:
         per_bin = f" x {channels} channels" if channels > 1 else ""
         raise TensorShapeError(
-            f"the network takes event tensors of T = {config.bins} bins{per_bin}, found {x.shape[1]} "
+            f"the network takes event tensors of T = {config.presented_bins} bins{per_bin}, found {x.shape[1]} "
             f"(shape {tuple(x.shape)})"
         )
-    return config, x.astype(jnp.float32).reshape(x.shape[0], config.bins, channels, *x.shape[2:])
+    return config, x.astype(jnp.float32).reshape(x.shape[0], config.presented_bins, channels, *x.shape[2:])
 
 
 def input_stats(net: Network | SNNConfig, tensor) -> jax.Array:

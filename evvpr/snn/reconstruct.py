@@ -41,8 +41,8 @@ class SNNReconstructor:
     input
         What the network reads (an event :class:`~evvpr.inputs.InputSpec`). Under
         ``presentation = "static"`` it is the CNN's input, shown in each of the
-        network's ``config.bins`` presented bins: its channels must be the network's
-        input channels. Otherwise it is a tensor of the network's ``config.bins`` bins
+        network's ``config.presented_bins`` presented bins: its channels must be the network's
+        input channels. Otherwise it is a tensor of the network's ``config.presented_bins`` bins
         and ``in_channels`` channels per bin (2: the polarity tensor, 1: the event tensor).
     name
         Name recorded with outputs.
@@ -84,9 +84,9 @@ class SNNReconstructor:
                                  f"channel(s); {input} has {input.channels}")
         else:
             per_bin = {"event_tensor": 1, "polarity_tensor": 2}.get(input.kind)
-            if per_bin != net.in_channels or input.bins != net.config.bins:
+            if per_bin != net.in_channels or input.bins != net.config.presented_bins:
                 want = "polarity_tensor" if net.in_channels == 2 else "event_tensor"
-                raise ValueError(f"{name} takes the {want} in {net.config.bins} bin(s) "
+                raise ValueError(f"{name} takes the {want} in {net.config.presented_bins} bin(s) "
                                  f"({net.config.presentation} presentation); found {input}")
         self.net = net
         self.name = name

@@ -1,8 +1,8 @@
 """The time loop: a one-step cell scanned over time with ``jax.lax.scan`` (or unrolled).
 
 A *cell* is a pure function ``cell(x, state, params) -> (output, state)`` that
-advances a network (or one population) by one time step of ``dt`` seconds; it uses
-the same ``dt`` that :func:`run` is given (:func:`neuron_cell` builds one from a
+advances a network (or one population) by one simulation step of ``step_s`` seconds;
+it uses the same ``step_s`` that :func:`run` is given (:func:`neuron_cell` builds one from a
 :class:`~evvpr.snn.neurons.NeuronModel`). :func:`run` presents the input's bins one
 after another, each held for ``steps_per_bin`` steps, passes the cell's output
 through an output :data:`~evvpr.snn.synapses.Lowpass` synapse, and reads one value
@@ -38,7 +38,7 @@ from typing import Any, Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from evvpr.snn.neurons import DT, NeuronModel, spike_counts
+from evvpr.snn.neurons import STEP_S, NeuronModel, spike_counts
 from evvpr.snn.synapses import LowpassParams, LowpassState, lowpass_init, lowpass_step
 
 __all__ = ["Readout", "RunResult", "run", "neuron_cell", "count_spikes", "identity"]
@@ -104,9 +104,9 @@ def _no_count(output, state, params):
 
 @functools.partial(
     jax.jit,
-    static_argnames=("cell", "steps_per_bin", "readout", "dt", "select", "count", "record_steps", "unroll"),
+    static_argnames=("cell", "steps_per_bin", "readout", "step_s", "select", "count", "record_steps", "unroll"),
 )
-def _run(cell, inputs, state, params, syn_state, *, steps_per_bin, readout, dt, select, count,
+def _run(cell, inputs, state, params, syn_state, *, steps_per_bin, readout, step_s, select, count,
          record_steps, unroll):
     scan = _unrolled_scan if unroll else jax.lax.scan
     syn_params = LowpassParams(readout.tau)
@@ -121,7 +121,7 @@ def _run(cell, inputs, state, params, syn_state, *, steps_per_bin, readout, dt, 
         state, syn_state, counts, acc = carry
         out, state = cell(x, state, params)
         counts = jax.tree.map(jnp.add, counts, count(out, state, params))
-        y, syn_state = lowpass_step(select(out), syn_state, syn_params, dt)
+        y, syn_state = lowpass_step(select(out), syn_state, syn_params, step_s)
         if readout.rule == "mean":
             acc = acc + jnp.where(i >= first_mean, y, 0).astype(acc.dtype)
         return (state, syn_state, counts, acc), (y if record_steps else None)
@@ -161,7 +161,7 @@ def run(
     *,
     steps_per_bin: int,
     readout: Readout = Readout(),
-    dt: float = DT,
+    step_s: float = STEP_S,
     select: Callable[[Any], jax.Array] = identity,
     count: Callable[[Any, Any, Any], Any] | None = None,
     record_steps: bool = False,
@@ -173,7 +173,7 @@ def run(
     Parameters
     ----------
     cell
-        ``cell(x, state, params) -> (output, state)``, one step of ``dt`` seconds.
+        ``cell(x, state, params) -> (output, state)``, one step of ``step_s`` seconds.
     inputs : (n_bins, ...) array or pytree of such arrays
         One input per bin; bin ``i`` is the cell's input for steps
         ``[i * steps_per_bin, (i + 1) * steps_per_bin)``.
@@ -185,8 +185,8 @@ def run(
         Steps each bin is held, >= 1.
     readout
         Output synapse and readout rule, see :class:`Readout`.
-    dt
-        Time step, s; used by the output synapse (the cell must use the same).
+    step_s
+        Simulation time step, s; used by the output synapse (the cell must use the same).
     select
         ``select(output) -> array`` picks what the output synapse filters.
     count
@@ -218,8 +218,8 @@ def run(
         )
     if not readout.tau >= 0:
         raise ValueError(f"readout.tau must be >= 0 s; found {readout.tau!r}")
-    if not dt > 0:
-        raise ValueError(f"dt must be > 0 s; found {dt!r}")
+    if not step_s > 0:
+        raise ValueError(f"step_s must be > 0 s; found {step_s!r}")
     leaves = jax.tree.leaves(inputs)
     if not leaves or any(jnp.ndim(a) < 1 or jnp.shape(a)[0] < 1 for a in leaves):
         raise ValueError("inputs must have a leading bins axis of length >= 1")
@@ -232,27 +232,27 @@ def run(
         synapse_state = lowpass_init(shape.shape, dtype=shape.dtype)
     outputs, trace, counts, state, syn_state = _run(
         cell, inputs, state, params, synapse_state, steps_per_bin=steps_per_bin, readout=readout,
-        dt=float(dt), select=select, count=count or _no_count, record_steps=record_steps, unroll=bool(unroll),
+        step_s=float(step_s), select=select, count=count or _no_count, record_steps=record_steps, unroll=bool(unroll),
     )
     return RunResult(outputs, trace, counts, state, syn_state, n_bins.pop() * steps_per_bin)
 
 
 @functools.cache
-def neuron_cell(model: NeuronModel, dt: float = DT) -> Cell:
-    """A cell of one population of ``model`` neurons driven by the input (cached per model, dt)."""
+def neuron_cell(model: NeuronModel, step_s: float = STEP_S) -> Cell:
+    """A cell of one population of ``model`` neurons driven by the input (cached per model, step)."""
 
     def cell(x, state, params):
-        return model.step(x, state, params, dt)
+        return model.step(x, state, params, step_s)
 
     cell.__name__ = f"{model.name}_cell"
     return cell
 
 
 @functools.cache
-def count_spikes(dt: float = DT) -> Callable[[Any, Any, Any], jax.Array]:
-    """A ``count`` hook for :func:`neuron_cell`: spikes per neuron this step (cached per dt)."""
+def count_spikes(step_s: float = STEP_S) -> Callable[[Any, Any, Any], jax.Array]:
+    """A ``count`` hook for :func:`neuron_cell`: spikes per neuron this step (cached per step)."""
 
     def count(output, state, params):
-        return spike_counts(output, params, dt)
+        return spike_counts(output, params, step_s)
 
     return count

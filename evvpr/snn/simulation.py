@@ -2,7 +2,7 @@
 
 Presentation (:func:`simulate`): the ``T`` bins of an event tensor are normalised
 (:func:`~evvpr.snn.presentation.prepare_input`) and presented one after another, each
-held for ``steps_per_bin`` steps of ``dt``; nothing is reset between bins. The ops
+held for ``steps_per_bin`` steps of ``SNNConfig.step_s``; nothing is reset between bins. The ops
 that read the input through no neurons (padding and the first convolution) are
 constant while a bin is held and are computed once per bin (once per presentation
 when static). Each presented bin holds that bin's events (``presentation = "bins"``),
@@ -23,7 +23,7 @@ the *activity* of its input summed over all steps, from which
 :func:`~evvpr.snn.counts.layer_counts` makes :class:`~evvpr.energy.LayerCount` rows
 (synaptic events = activity x exact fan-out). Activity is the number of spikes an
 input element sent; an input that is not a spike train counts as the spikes it would
-be at its rate scale (``|x| * s * dt`` per step): the network input at
+be at its rate scale (``|x| * s * step_s`` per step): the network input at
 ``scales["input"]``, and a transposed convolution's output (read by the next
 convolution without neurons in between) at the scale of the neurons that feed it. A
 convolution after a pooling op receives every spike of the pooled window (exact for
@@ -132,7 +132,7 @@ def simulate(net: Network, tensor, *, key: jax.Array | None = None, mode: str = 
     state = init_state(net, x.shape[1:4], key=key, mode=mode)
     held = _hold(net.program, net.params, x, net.config.presentation == "static")
     res = run(cell, held, state, (net.params, net.scales), steps_per_bin=k, readout=net.config.readout,
-              dt=net.config.dt, select=_select if count else _identity, count=_count if count else None,
+              step_s=net.config.step_s, select=_select if count else _identity, count=_count if count else None,
               record_steps=record_steps, unroll=unroll)
     outputs = jnp.transpose(res.outputs, (0, 1, 4, 2, 3))
     trace = None if res.trace is None else jnp.transpose(res.trace, (0, 1, 2, 5, 3, 4))
@@ -167,13 +167,13 @@ def make_cell(program: tuple[Op, ...], config: SNNConfig, mode: str = "spiking",
     spiking_model = config.model
     rate_model = NEURONS.get(spiking_model.rate_model)
     if mode == "rate" or not spiking_model.spiking:
-        model, step = rate_model, functools.partial(_step, rate_model, config.dt)
+        model, step = rate_model, functools.partial(_step, rate_model, config.step_s)
     elif mode == "surrogate":
-        model, step = spiking_model, _spiking_rate_grad(spiking_model, rate_model, config.dt)
+        model, step = spiking_model, _spiking_rate_grad(spiking_model, rate_model, config.step_s)
     else:
-        model, step = spiking_model, functools.partial(_step, spiking_model, config.dt)
+        model, step = spiking_model, functools.partial(_step, spiking_model, config.step_s)
     syn = LowpassParams(config.synapse_tau)
-    dt = config.dt
+    dt = config.step_s
     sources = _source_map(program)
 
     def body(x, state, params):

@@ -23,7 +23,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from evvpr.snn.neurons import DT, rounded
+from evvpr.snn.neurons import STEP_S, rounded
 
 __all__ = [
     "LowpassParams",
@@ -61,7 +61,7 @@ class LowpassState(NamedTuple):
     y: jax.Array
 
 
-def lowpass_coefficients(tau, dt: float = DT):
+def lowpass_coefficients(tau, dt: float = STEP_S):
     """ZOH coefficients ``(a, b)`` of ``y[n] = a y[n-1] + b x[n]`` for time constant ``tau`` s.
 
     ``a = exp(-dt / tau)``, ``b = 1 - a``; ``(0, 1)`` for ``tau = 0``.
@@ -79,7 +79,7 @@ def lowpass_init(shape, *, y0=0.0, dtype=None) -> LowpassState:
     return LowpassState(jnp.broadcast_to(jnp.asarray(y0, dtype), shape))
 
 
-def lowpass_step(x, state: LowpassState, params: LowpassParams, dt: float = DT):
+def lowpass_step(x, state: LowpassState, params: LowpassParams, dt: float = STEP_S):
     """One step of :data:`Lowpass`.
 
     Parameters
@@ -104,7 +104,7 @@ def lowpass_step(x, state: LowpassState, params: LowpassParams, dt: float = DT):
     return y, LowpassState(y)
 
 
-def lowpass_filt(x, tau, dt: float = DT, *, axis: int = 0, y0=0.0):
+def lowpass_filt(x, tau, dt: float = STEP_S, *, axis: int = 0, y0=0.0):
     """Filter a whole signal along ``axis``, as ``nengo.Lowpass(tau).filt(x, dt=dt, y0=y0)``.
 
     Parameters
@@ -150,7 +150,7 @@ class SynapseModel:
     init_state
         ``init_state(shape, *, y0=0.0, dtype=None) -> state``.
     step
-        ``step(x, state, params, dt=DT) -> (y, state)``.
+        ``step(x, state, params, dt=STEP_S) -> (y, state)``.
     """
 
     name: str

@@ -70,7 +70,7 @@ class FitConfig:
         (0.592 against 0.590 after 3 epochs: a tie within the noise of 12 frames).
     steps_per_bin
         Steps per bin during training (None: the network's). With fewer steps the
-        time step grows so that a bin lasts as long as at inference (``dt *
+        time step grows so that a bin lasts as long as at inference (``step_s *
         net_steps / steps_per_bin``): the same continuous-time network, discretised
         more coarsely, about ``net_steps / steps_per_bin`` times cheaper to train.
     seed
@@ -285,7 +285,7 @@ def fit(net, inputs: np.ndarray, targets: np.ndarray, config: FitConfig = FitCon
     net : evvpr.snn.network.Network
         Start point, e.g. :func:`converters.convert` of the CNN.
     inputs : (N, T C, H, W) float32
-        Event tensors (T must be ``net.config.bins``, C ``net.in_channels``; under
+        Event tensors (T must be ``net.config.presented_bins``, C ``net.in_channels``; under
         ``presentation = "static"`` the CNN's inputs, ``(N, C, H, W)``; see
         :func:`~evvpr.snn.presentation.prepare_input` and ``net.tensor_channels``).
     targets : (N, H, W)

@@ -24,7 +24,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from run import HERE, ROOT, input_norm, input_specs, places, recordings, world  # the experiment's helpers
+from run import HERE, ROOT, input_norm, input_specs, places, recordings, renamed, world  # the experiment's helpers
 
 #: (presentation, bin duration s, steps per bin): the grid, the shipped setting among it.
 GRID = (
@@ -57,13 +57,14 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=HERE / "presentation.json")
     args = parser.parse_args()
     started = time.perf_counter()
-    cfg = tomllib.loads((HERE / "config.toml").read_text())
+    cfg = renamed(tomllib.loads((HERE / "config.toml").read_text()))
     d, c = cfg["data"], cfg["convert"]
     roots = [(HERE / p).resolve() for p in cfg["worlds"]]
     cnn_path = args.cnn.resolve() if args.cnn else (HERE / cfg["cnn"]).resolve()
     checkpoint = load_checkpoint(cnn_path)
     cnn, cnn_info = checkpoint.model.eval(), {"input": checkpoint.config.get("input", {})}
-    image_kind = input_specs(cnn_info, "static", d["bins"], d["dt_us"])[0].kind
+    image_spec = input_specs(cnn_info, "static", d["presented_bins"], d["dt_us"])[0]
+    image_kind = image_spec.kind
     grid = [row for row in GRID if row[0] == "static" or image_kind in ("event_image", "polarity_image")]
     pairs, sets = {}, {}
 
@@ -75,23 +76,24 @@ def main() -> None:
     # 3 and 2 places per traverse keep the grid of presentations (presentation.json) affordable
     for name, seed, per in (("validation", d["val_seed"], 3), ("held_out", d["test_seed"], 2)):
         files = recordings(world(seed, roots))
-        images = pairs_of(files, input_specs(cnn_info, "static", d["bins"], d["dt_us"])[0])
+        images = pairs_of(files, image_spec)
         sets[name] = (files, places(images, per))
     torch.set_num_threads(1)
-    image_pairs = {name: pairs_of(files, input_specs(cnn_info, "static", d["bins"], d["dt_us"])[0]).subset(pick)
-                   for name, (files, pick) in sets.items()}
+    image_pairs = {name: pairs_of(files, image_spec).subset(pick) for name, (files, pick) in sets.items()}
     rows = [{"model": "evreconnet-c", **{name: evaluate_pairs(cnn, img, batch_size=2)["score"]
                                          for name, img in image_pairs.items()}}]
     print(rows[0], flush=True)
     base = convert(cnn, ConvertConfig(neuron=c["neuron"], synapse_tau=c["synapse_tau"], max_rate=c["max_rate"],
-                                      bins=d["bins"], pool=c["pool"], readout=Readout(0.010, "mean")))
+                                      presented_bins=d["presented_bins"], pool=c["pool"],
+                                      readout=Readout(0.010, "mean")))
     for presentation, bin_s, k in grid:
-        net = base.with_config(presentation=presentation, steps_per_bin=k, dt=bin_s / k,
+        net = base.with_config(presentation=presentation, steps_per_bin=k, step_s=bin_s / k,
                                input_norm=input_norm(presentation))
         row = {"presentation": presentation, "bin_s": bin_s, "steps_per_bin": k, "dt_s": bin_s / k,
-               "steps": k * d["bins"]}
+               "steps": k * d["presented_bins"]}
         for name, (files, pick) in sets.items():
-            tensors = pairs_of(files, input_specs(cnn_info, presentation, d["bins"], d["dt_us"])[1]).subset(pick)
+            spec = input_specs(cnn_info, presentation, d["presented_bins"], d["dt_us"])[1]
+            tensors = pairs_of(files, spec).subset(pick)
             for mode in ("spiking", "rate"):
                 row[f"{name}_{mode}"] = evaluate(net, tensors.inputs, tensors.targets, mode=mode,
                                                  key=jax.random.key(0))["score"]

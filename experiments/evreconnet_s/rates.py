@@ -67,10 +67,10 @@ def main() -> None:
         t0 = time.perf_counter()
         score = evaluate(scaled, test.inputs, test.targets)["score"]
         counts, _, mean_rate, steps = spikes(scaled, test.inputs[:nf])
-        joules = {mode: energy.estimate(counts, "loihi", timesteps=steps, dt=scaled.config.dt, mode=mode).total_j
+        joules = {mode: energy.estimate(counts, "loihi", timesteps=steps, dt=scaled.config.step_s, mode=mode).total_j
                   for mode in ("keras-spiking", "measured")}
         rows.append({"scales": kind, **setting, "ms_ssim": score, "mean_firing_rate_hz": mean_rate,
-                     "spikes_per_neuron_step": mean_rate * scaled.config.dt,
+                     "spikes_per_neuron_step": mean_rate * scaled.config.step_s,
                      "loihi_j_keras_spiking": joules["keras-spiking"], "loihi_j_measured": joules["measured"],
                      "layer_scales": {k: float(v) for k, v in scaled.scales.items()}})
         print(f"{kind:6s} {setting}: MS-SSIM {score:.4f}, {mean_rate:.1f} Hz, Loihi {joules['measured']:.3f} J "
@@ -79,7 +79,8 @@ def main() -> None:
         "command": "uv run python experiments/evreconnet_s/rates.py",
         "weights": os.path.relpath(args.weights, ROOT),
         "shipped_hz_per_unit": float(doc["conversion"]["max_rate"]),
-        "held_out_pairs": len(test), "energy_frames": nf, "steps": int(net.config.bins * net.config.steps_per_bin),
+        "held_out_pairs": len(test), "energy_frames": nf,
+        "steps": int(net.config.presented_bins * net.config.steps_per_bin),
         "rows": rows,
         "total_s": time.perf_counter() - started,
         "machine": {**machine(("jax",)), "load_average": os.getloadavg()},

@@ -44,6 +44,17 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 
+#: config.toml keys renamed, ``(section, earlier name) -> name``; the earlier names still work (in ``--set`` too).
+RENAMED = {("data", "bins"): "presented_bins", ("convert", "dt"): "step_s"}
+
+
+def renamed(cfg: dict) -> dict:
+    """``cfg`` with the keys of :data:`RENAMED` given under an earlier name moved to their name (in place)."""
+    for (section, old), new in RENAMED.items():
+        if old in cfg.get(section, {}):
+            cfg[section][new] = cfg[section].pop(old)
+    return cfg
+
 
 def world(seed: int, roots: list[Path]) -> Path:
     for root in roots:
@@ -141,7 +152,7 @@ def main() -> None:
     parser.add_argument("--tag", default="", help="suffix of results.json / curve.csv (e.g. _epochs10)")
     args = parser.parse_args()
     started = time.perf_counter()
-    cfg = tomllib.loads(args.config.read_text())
+    cfg = renamed(tomllib.loads(args.config.read_text()))
     for item in args.set:
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
@@ -149,6 +160,7 @@ def main() -> None:
         if section not in sections or not name or not value:
             parser.error(f"--set {item!r}: expected SECTION.KEY=VALUE with SECTION one of {', '.join(sections)}")
         cfg[section][name] = tomllib.loads(f"v = {value}")["v"]
+        renamed(cfg)
     base = args.config.resolve().parent
 
     import jax
@@ -178,7 +190,7 @@ def main() -> None:
     t0 = time.perf_counter()
     cnn, cnn_info = load_cnn((base / cfg["cnn"]).resolve(), train_files, work)
     cnn.eval()
-    image_input, tensor_input = input_specs(cnn_info, c.get("presentation", "bins"), d["bins"], d["dt_us"])
+    image_input, tensor_input = input_specs(cnn_info, c.get("presentation", "bins"), d["presented_bins"], d["dt_us"])
     tensor_cfg = PairsConfig(target="edges", input=tensor_input)
     train = build_pairs(train_files, tensor_cfg)
     test_all = build_pairs(test_files, tensor_cfg)
@@ -192,7 +204,8 @@ def main() -> None:
 
     # ------------------------------------------------------------- conversion
     convert_cfg = ConvertConfig(neuron=c["neuron"], synapse_tau=c["synapse_tau"], max_rate=c["max_rate"],
-                                steps_per_bin=c["steps_per_bin"], dt=c.get("dt", 0.001), bins=d["bins"], pool=c["pool"],
+                                steps_per_bin=c["steps_per_bin"], step_s=c.get("step_s", 0.001),
+                                presented_bins=d["presented_bins"], pool=c["pool"],
                                 presentation=c.get("presentation", "bins"), readout=Readout(0.010, "mean"),
                                 input_norm=input_norm(c.get("presentation", "bins")))
     net0 = convert(cnn, convert_cfg)
@@ -258,7 +271,7 @@ def main() -> None:
             rms = float(np.sqrt(np.mean((np.asarray(spk) - np.asarray(rate)) ** 2)))
             scale = float(np.sqrt(np.mean(np.asarray(rate) ** 2)))
             pdiff = float(np.mean(np.abs(np.asarray(jax.nn.sigmoid(spk)) - np.asarray(jax.nn.sigmoid(rate)))))
-            curve.append({"steps_per_bin": k, "steps": k * d["bins"], "dt_s": scaled.config.dt,
+            curve.append({"steps_per_bin": k, "steps": k * d["presented_bins"], "dt_s": scaled.config.step_s,
                           "max_rate_hz": float(max_rate),
                           "rms_logit_error": rms, "relative_rms_error": rms / scale,
                           "mean_abs_probability_error": pdiff})
@@ -315,7 +328,7 @@ def main() -> None:
         "cnn": cnn_info,
         "data": {"train_files": [os.path.relpath(p, ROOT) for p in train_files], "n_train": len(train),
                  "test_files": [os.path.relpath(p, ROOT) for p in test_files], "n_test": len(test),
-                 "test_t_us": test.t_us.tolist(), "dt_us": d["dt_us"], "bins": d["bins"]},
+                 "test_t_us": test.t_us.tolist(), "dt_us": d["dt_us"], "bins": d["presented_bins"]},
         "conversion": convert_cfg.to_dict(),
         "parity_rate_vs_torch_max_abs": parity,
         "table_iv_ms_ssim_per_condition": table_iv,

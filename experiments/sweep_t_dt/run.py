@@ -6,7 +6,7 @@
 At inference, with the shipped networks (no retraining per setting):
 
 - ``evreconnet-s`` (the spiking network, trained at T = 10) is presented T bins
-  (:meth:`evvpr.snn.network.Network.with_config`, ``bins = T``, each bin held for
+  (:meth:`evvpr.snn.network.Network.with_config`, ``presented_bins = T``, each bin held for
   ``steps_per_bin`` steps): bins of the event tensor of ``[t - dt, t + dt)`` for a
   network shown them one after another, or T presentations of the CNN's own input
   under ``presentation = "static"`` (the shipped network: its 6-bin polarity tensor);
@@ -61,7 +61,7 @@ def register_settings(bins: list[int], dt_us: int, steps_per_bin: int | None) ->
     def s_load(T):
         def load(weights=None, **options):
             base = load_snn_reconstructor(weights, steps_per_bin=steps_per_bin)
-            net = base.net.with_config(bins=T)
+            net = base.net.with_config(presented_bins=T)
             # T presentations of the CNN's own input (static), or an input of T bins
             spec = base.input if net.config.presentation == "static" else base.input.replace(bins=T)
             model = SNNReconstructor(net, input=spec, name=f"evreconnet-s-T{T}-dt{ms}ms", seed=base.seed,

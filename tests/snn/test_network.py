@@ -33,7 +33,7 @@ def _tensor(shape, seed=0):
 @pytest.fixture(scope="module")
 def small_net():
     return convert(build_unet(UNetConfig(widths=(4, 8)), seed=1).eval(),
-                   ConvertConfig(bins=3, steps_per_bin=4, readout=Readout(0.01, "mean")))
+                   ConvertConfig(presented_bins=3, steps_per_bin=4, readout=Readout(0.01, "mean")))
 
 
 def test_spikes_match_nengo():
@@ -42,7 +42,7 @@ def test_spikes_match_nengo():
     with torch.no_grad():
         layer.weight.fill_(1.0)
         layer.bias.zero_()
-    cfg = ConvertConfig(bins=4, steps_per_bin=50, input_norm="scale", input_scale=0.01, max_rate=100.0)
+    cfg = ConvertConfig(presented_bins=4, steps_per_bin=50, input_norm="scale", input_scale=0.01, max_rate=100.0)
     net = convert(nn.Sequential(layer, nn.ReLU()), cfg)
     tensor = np.random.default_rng(0).uniform(0, 200, (1, 4, 3, 5)).astype(np.float32)
     key = jax.random.key(7)
@@ -99,7 +99,7 @@ def test_a_polarity_network_is_presented_off_and_on_and_ends_with_the_polarity_i
     from ..conftest import make_events
 
     cnn = build_unet(UNetConfig(widths=(4, 8), in_channels=2), seed=1).eval()
-    net = convert(cnn, ConvertConfig(bins=3, steps_per_bin=4, presentation="cumulative", synapse_tau=0.0,
+    net = convert(cnn, ConvertConfig(presented_bins=3, steps_per_bin=4, presentation="cumulative", synapse_tau=0.0,
                                      readout=Readout(0.0, "last")))
     assert net.in_channels == 2
     events = make_events(4000, SensorSize(12, 10), rate_hz=2e5, seed=4)  # 20 ms
@@ -131,7 +131,7 @@ def test_static_presentation_shows_the_cnn_input_of_a_stacked_tensor_in_every_bi
     from ..conftest import make_events
 
     cnn = build_unet(UNetConfig(widths=(4, 8), in_channels=6), seed=1).eval()  # 3 bins x OFF/ON stacked
-    net = convert(cnn, ConvertConfig(bins=4, steps_per_bin=2, presentation="static", input_norm="scale",
+    net = convert(cnn, ConvertConfig(presented_bins=4, steps_per_bin=2, presentation="static", input_norm="scale",
                                      synapse_tau=0.0, readout=Readout(0.0, "last")))
     assert (net.in_channels, net.tensor_channels) == (6, 6)
     events = make_events(4000, SensorSize(12, 10), rate_hz=2e5, seed=5)
@@ -160,7 +160,7 @@ def test_static_presentation_shows_the_cnn_input_of_a_stacked_tensor_in_every_bi
 def test_spiking_output_approaches_rate_output():
     # from 8 steps per bin on, the outputs have left their start-up transient (experiments/evreconnet_s
     # writes the whole curve): the spiking readout's error against the rate twin falls with more steps
-    net = convert(build_unet(UNetConfig(widths=(4,)), seed=1).eval(), ConvertConfig(bins=2))
+    net = convert(build_unet(UNetConfig(widths=(4,)), seed=1).eval(), ConvertConfig(presented_bins=2))
     tensor = _tensor((1, 2, 12, 12), seed=3)
     errors = []
     for k in (8, 128):
@@ -174,7 +174,7 @@ def test_measured_synaptic_events_against_torch_scatter():
     torch.manual_seed(0)
     model = nn.Sequential(nn.Conv2d(1, 3, 3, padding=1), nn.ReLU(), nn.ConvTranspose2d(3, 2, 2, stride=2), nn.ReLU(),
                           nn.Conv2d(2, 4, 3, padding=1, stride=2))
-    net = convert(model.eval(), ConvertConfig(bins=2, steps_per_bin=20))
+    net = convert(model.eval(), ConvertConfig(presented_bins=2, steps_per_bin=20))
     res = simulate(net, _tensor((1, 2, 9, 8)), key=jax.random.key(1), count=True)
     rows = {r.name: r for r in layer_counts(net, (9, 8), counts=res.counts, steps=res.steps)}
     # every spike reaches each output its kernel covers: scatter the counts with all-ones kernels in torch
@@ -269,7 +269,7 @@ def test_held_first_layer_equals_evaluating_every_step(small_net, presentation):
     x = prepare_input(net, tensor)
     cell = make_cell(net.program, net.config, "spiking", True)
     raw = run(cell, {"input": x}, init_state(net, x.shape[1:4], key=key), (net.params, net.scales),
-              steps_per_bin=net.config.steps_per_bin, readout=net.config.readout, dt=net.config.dt,
+              steps_per_bin=net.config.steps_per_bin, readout=net.config.readout, step_s=net.config.step_s,
               select=lambda o: o[0], count=lambda o, s, p: o[1])
     np.testing.assert_allclose(np.asarray(held.outputs), np.transpose(np.asarray(raw.outputs), (0, 1, 4, 2, 3)),
                                rtol=1e-6, atol=1e-6)

@@ -48,7 +48,7 @@ def test_readout_rules_match_nengo(x64):
     params = RectifiedLinearParams()
 
     last = run(cell, jnp.asarray(currents), state, params, steps_per_bin=k, readout=Readout(TAU, "last"),
-               dt=DT, count=count_spikes(DT), record_steps=True)
+               step_s=DT, count=count_spikes(DT), record_steps=True)
     ends = np.arange(1, n_bins + 1) * k - 1
     np.testing.assert_allclose(last.outputs, filtered[ends], rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(last.trace.reshape(-1, n), filtered, rtol=1e-12, atol=1e-9)
@@ -56,15 +56,15 @@ def test_readout_rules_match_nengo(x64):
     assert last.steps == n_bins * k
 
     mean = run(cell, jnp.asarray(currents), state, params, steps_per_bin=k,
-               readout=Readout(TAU, "mean", mean_steps=10), dt=DT)
+               readout=Readout(TAU, "mean", mean_steps=10), step_s=DT)
     expected = filtered.reshape(n_bins, k, n)[:, -10:].mean(axis=1)
     np.testing.assert_allclose(mean.outputs, expected, rtol=1e-12, atol=1e-9)
     whole = run(cell, jnp.asarray(currents), state, params, steps_per_bin=k, readout=Readout(TAU, "mean"),
-                dt=DT)
+                step_s=DT)
     np.testing.assert_allclose(whole.outputs, filtered.reshape(n_bins, k, n).mean(axis=1), rtol=1e-12,
                                atol=1e-9)
     # the spiking state after the run is nengo's
-    raw = run(cell, jnp.asarray(currents), state, params, steps_per_bin=k, readout=Readout(0.0), dt=DT)
+    raw = run(cell, jnp.asarray(currents), state, params, steps_per_bin=k, readout=Readout(0.0), step_s=DT)
     np.testing.assert_array_equal(raw.outputs, spikes[ends])
 
 
@@ -82,7 +82,7 @@ def test_nengo_simulator_probe_reads_one_step_later(x64):
     with nengo.Simulator(net, dt=DT, progress_bar=False) as sim:
         sim.run_steps(steps)
     res = run(neuron_cell(SpikingRectifiedLinear, DT), jnp.asarray(currents), state, RectifiedLinearParams(),
-              steps_per_bin=1, readout=Readout(TAU), dt=DT)
+              steps_per_bin=1, readout=Readout(TAU), step_s=DT)
     np.testing.assert_allclose(sim.data[probe][1:], res.outputs[:-1], rtol=1e-12, atol=1e-9)
     assert not sim.data[probe][0].any()
 
@@ -117,7 +117,7 @@ def test_network_cell_with_taps_equals_a_plain_loop():
     key1, key2 = jax.random.split(jax.random.key(1))
     state = (LIF.init_state((n_hidden,), key=key1), SpikingRectifiedLinear.init_state((n_out,), key=key2))
     cell, select, count = _two_layer()
-    res = run(cell, inputs, state, params, steps_per_bin=k, readout=Readout(TAU, "last"), dt=DT,
+    res = run(cell, inputs, state, params, steps_per_bin=k, readout=Readout(TAU, "last"), step_s=DT,
               select=select, count=count, record_steps=True)
 
     # the same cell stepped by hand, jitted once, outside any scan
@@ -145,9 +145,9 @@ def test_state_carries_over_between_bins():
     currents = jnp.asarray(np.random.default_rng(3).uniform(0, 500, (2, 5)), jnp.float32)
     cell, params = neuron_cell(SpikingRectifiedLinear, DT), RectifiedLinearParams()
     state = SpikingRectifiedLinear.init_state((5,), key=jax.random.key(4))
-    both = run(cell, currents, state, params, steps_per_bin=7, dt=DT, count=count_spikes(DT))
-    first = run(cell, currents[:1], state, params, steps_per_bin=7, dt=DT, count=count_spikes(DT))
-    second = run(cell, currents[1:], first.state, params, steps_per_bin=7, dt=DT, count=count_spikes(DT),
+    both = run(cell, currents, state, params, steps_per_bin=7, step_s=DT, count=count_spikes(DT))
+    first = run(cell, currents[:1], state, params, steps_per_bin=7, step_s=DT, count=count_spikes(DT))
+    second = run(cell, currents[1:], first.state, params, steps_per_bin=7, step_s=DT, count=count_spikes(DT),
                  synapse_state=first.synapse_state)
     np.testing.assert_array_equal(both.outputs, np.concatenate([first.outputs, second.outputs]))
     np.testing.assert_array_equal(both.counts, first.counts + second.counts)
@@ -160,7 +160,7 @@ def test_state_carries_over_between_bins():
     ({"steps_per_bin": 4, "readout": Readout(rule="median")}, "rule"),
     ({"steps_per_bin": 4, "readout": Readout(rule="mean", mean_steps=5)}, "mean_steps"),
     ({"steps_per_bin": 4, "readout": Readout(tau=-0.1)}, "tau"),
-    ({"steps_per_bin": 4, "dt": 0.0}, "dt"),
+    ({"steps_per_bin": 4, "step_s": 0.0}, "step_s"),
 ])
 def test_run_rejects_bad_settings(kwargs, match):
     cell, state = neuron_cell(SpikingRectifiedLinear, DT), SpikingRectifiedLinear.init_state((3,))

@@ -36,7 +36,7 @@ def net():
     torch.manual_seed(0)  # a small stand-in for the U-Net (converted the same way; it compiles faster)
     model = nn.Sequential(nn.Conv2d(1, 4, 3, padding=1), nn.ReLU(), nn.Conv2d(4, 4, 3, padding=1), nn.ReLU(),
                           nn.Conv2d(4, 1, 1))
-    return convert(model.eval(), ConvertConfig(bins=2, steps_per_bin=2))
+    return convert(model.eval(), ConvertConfig(presented_bins=2, steps_per_bin=2))
 
 
 FIT = FitConfig(epochs=3, steps_per_epoch=2, batch_size=2, crop=(12, 12), seed=3, lr=1e-2, mode="rate")
@@ -114,7 +114,7 @@ def test_losses_against_torch(net):
 def test_a_network_of_two_channels_per_bin_trains_on_polarity_tensors(tmp_path):
     torch.manual_seed(1)
     model = nn.Sequential(nn.Conv2d(2, 4, 3, padding=1), nn.ReLU(), nn.Conv2d(4, 1, 1))
-    polar = convert(model.eval(), ConvertConfig(bins=2, steps_per_bin=2))
+    polar = convert(model.eval(), ConvertConfig(presented_bins=2, steps_per_bin=2))
     x, y = _data(bins=4)  # (N, 2 bins x 2 channels, H, W)
     res = fit(polar, x, y, FIT, out_dir=tmp_path)
     losses = [h["train_loss"] for h in res.history]
@@ -134,10 +134,10 @@ def test_bad_checkpoints(net, tmp_path):
     path = save_network(tmp_path / "snn", net)
     loaded, _ = load_network(path, expect=net)
     assert loaded.program == net.program and loaded.config == net.config
-    cumulative = net.with_config(presentation="cumulative", dt=0.02, steps_per_bin=1)
+    cumulative = net.with_config(presentation="cumulative", step_s=0.02, steps_per_bin=1)
     assert load_network(save_network(tmp_path / "cum", cumulative))[0].config == cumulative.config
     # another architecture
-    other = convert(build_unet(UNetConfig(widths=(4,)), seed=0), ConvertConfig(bins=2))
+    other = convert(build_unet(UNetConfig(widths=(4,)), seed=0), ConvertConfig(presented_bins=2))
     with pytest.raises(CheckpointError, match="another architecture"):
         load_network(path, expect=other)
     # a CNN checkpoint is not an SNN checkpoint
@@ -195,7 +195,7 @@ def test_reconstructor_steps_per_bin_keeps_the_bin_duration(net, tmp_path):
     coarse = spec.build(weights=tmp_path / "s", mode="rate", steps_per_bin=1)
     cfg, cfg1 = fine.net.config, coarse.net.config
     assert (cfg.steps_per_bin, cfg1.steps_per_bin) == (2, 1)
-    assert cfg1.dt * cfg1.steps_per_bin == pytest.approx(cfg.dt * cfg.steps_per_bin)
+    assert cfg1.step_s * cfg1.steps_per_bin == pytest.approx(cfg.step_s * cfg.steps_per_bin)
     assert coarse.settings["snn"]["steps_per_bin"] == 1
     x, _ = _data(n=2, hw=(10, 9))
     # The same continuous-time rate network, discretised twice as coarsely: close, not equal.
