@@ -139,14 +139,14 @@ def _thin(cells, u, prob, alias, radiance, offset, inv_range, bright_factor, dt,
     return count
 
 
-def shot_counts(table_on: ShotTable, table_off: ShotTable, dt_us: int, config: PixelConfig, *,
+def shot_counts(table_on: ShotTable, table_off: ShotTable, frame_interval_us: int, config: PixelConfig, *,
                 rng: np.random.Generator) -> tuple[int, int]:
-    """Numbers of ON and OFF shot-noise candidates of one interval (the first draws of :func:`shot_noise`)."""
-    scale = config.shot_rate_hz / 2 * dt_us * 1e-6
+    """Numbers of ON and OFF shot-noise candidates of one frame interval (the first draws of :func:`shot_noise`)."""
+    scale = config.shot_rate_hz / 2 * frame_interval_us * 1e-6
     return int(rng.poisson(scale * table_on.total)), int(rng.poisson(scale * table_off.total))
 
 
-def shot_events(radiance, table_on, table_off, counts, dt_us, config, *, rng, width, ref, signal,
+def shot_events(radiance, table_on, table_off, counts, frame_interval_us, config, *, rng, width, ref, signal,
                 out_off, out_x, out_y, out_p, count) -> int:
     """The rest of :func:`shot_noise`, written into event buffers from ``count`` on.
 
@@ -163,7 +163,7 @@ def shot_events(radiance, table_on, table_off, counts, dt_us, config, *, rng, wi
         cells = np.cumsum(gaps[:k]) / gaps.sum()
         u = rng.random((k, 2))
         count = _thin(cells, u, table.prob, table.alias, flat, offset, inv_range, config.shot_bright_factor,
-                      dt_us, polarity, width, ref, signal, out_off, out_x, out_y, out_p, count)
+                      frame_interval_us, polarity, width, ref, signal, out_off, out_x, out_y, out_p, count)
     return count
 
 
@@ -171,19 +171,19 @@ def shot_noise(
     radiance: np.ndarray,
     table_on: ShotTable,
     table_off: ShotTable,
-    dt_us: int,
+    frame_interval_us: int,
     config: PixelConfig,
     *,
     rng: np.random.Generator,
 ):
-    """Shot-noise events of one interval of ``dt_us``.
+    """Shot-noise events of one frame interval of ``frame_interval_us``.
 
     The rate of polarity ``q`` at pixel ``i`` is
     ``shot_rate_hz / 2 * scale_q[i] * (1 + (shot_bright_factor - 1) * min(b(I_i), 1))``
     with ``scale_q = C_nominal / C_q`` (v2e). Candidates form a Poisson process of
     rate ``shot_rate_hz / 2 * sum(scale_q)``; each gets a pixel drawn with
     probability ``scale_q[i] / sum(scale_q)`` (alias table), a time uniform over
-    the offsets ``1..dt_us``, and is kept with the brightness term as probability
+    the offsets ``1..frame_interval_us``, and is kept with the brightness term as probability
     (at least ``shot_bright_factor``, so few are drawn in vain). The draws are: the
     two candidate counts (:func:`shot_counts`); then per polarity exponential
     spacings giving sorted uniforms that pick the alias cells in increasing order
@@ -203,12 +203,12 @@ def shot_noise(
     tuple
         ``(offset_us int32, x uint16, y uint16, polarity int8)``, unsorted.
     """
-    if config.shot_rate_hz == 0 or dt_us <= 0:
+    if config.shot_rate_hz == 0 or frame_interval_us <= 0:
         return np.empty(0, np.int32), np.empty(0, np.uint16), np.empty(0, np.uint16), np.empty(0, np.int8)
-    counts = shot_counts(table_on, table_off, dt_us, config, rng=rng)
+    counts = shot_counts(table_on, table_off, frame_interval_us, config, rng=rng)
     n = sum(counts)
     out = (np.empty(n, np.int32), np.empty(n, np.uint16), np.empty(n, np.uint16), np.empty(n, np.int8))
-    m = shot_events(radiance, table_on, table_off, counts, dt_us, config, rng=rng, width=radiance.shape[1],
+    m = shot_events(radiance, table_on, table_off, counts, frame_interval_us, config, rng=rng, width=radiance.shape[1],
                     ref=np.empty(0), signal=np.empty(0, np.float32), out_off=out[0], out_x=out[1], out_y=out[2],
                     out_p=out[3], count=0)
     return tuple(column[:m] for column in out)

@@ -20,7 +20,7 @@ reference level are in natural-log units, times in integer microseconds, rates i
 
        b(I)  = (I + I_d) / (W + I_d),        I_d = 20 / 255 * W,  W = white_level
        f_c   = cutoff_hz * b(I)              (no upper clip: HDR highlights are fast)
-       a     = 1 - exp(-2 pi f_c dt)
+       a     = 1 - exp(-2 pi f_c dt)       (dt: the interval since the previous frame)
        P    <- P + a * (L(I) - P)         (I of the new frame, as in v2e)
 
    The exact exponential update equals v2e's Euler step ``a = 2 pi f_c dt`` to first
@@ -219,10 +219,12 @@ def brightness_factor(radiance: np.ndarray, config: PixelConfig) -> np.ndarray:
     return (np.asarray(radiance, dtype=np.float32) + np.float32(offset)) / np.float32(config.white_level + offset)
 
 
-def lowpass_decay(radiance: np.ndarray, dt_us: int, config: PixelConfig, out: np.ndarray | None = None) -> np.ndarray:
-    """``1 - a = exp(-2 pi f_c(I) dt)`` of the photoreceptor filter (point 2), float32, same shape."""
+def lowpass_decay(radiance: np.ndarray, frame_interval_us: int, config: PixelConfig,
+                  out: np.ndarray | None = None) -> np.ndarray:
+    """``1 - a = exp(-2 pi f_c(I) dt)`` of the photoreceptor filter (point 2) over a frame
+    interval ``dt = frame_interval_us``, float32, same shape as ``radiance``."""
     offset = DARK_OFFSET * config.white_level
-    k = np.float32(-2 * math.pi * config.cutoff_hz * dt_us * 1e-6 / (config.white_level + offset))
+    k = np.float32(-2 * math.pi * config.cutoff_hz * frame_interval_us * 1e-6 / (config.white_level + offset))
     out = np.add(np.asarray(radiance, dtype=np.float32), np.float32(offset), out=out)
     np.multiply(out, k, out=out)
     return np.exp(out, out=out)
@@ -230,7 +232,7 @@ def lowpass_decay(radiance: np.ndarray, dt_us: int, config: PixelConfig, out: np
 
 # ------------------------------------------------------------------ kernels
 @numba.njit(cache=True, nogil=True)
-def signal_pass(a, b, level, slope, prev, decay, ref, con, coff, leak, tblock, t0, dt,
+def signal_pass(a, b, level, slope, prev, decay, ref, con, coff, leak, tblock, t0, frame_interval_us,
                 out_signal, flag):  # pragma: no cover
     """First pass over all pixels (vectorisable): the new signal and which pixels need work.
 
@@ -240,13 +242,13 @@ def signal_pass(a, b, level, slope, prev, decay, ref, con, coff, leak, tblock, t
     signal; otherwise the signal is low-pass filtered from ``prev``:
     ``prev + (1 - decay[i]) * (brightness - prev)``. It is written to
     ``out_signal`` (float32). When ``leak`` is not empty the reference sinks by
-    ``leak[i] * dt`` (``ref`` is updated). ``flag[i]`` is set where the signal
+    ``leak[i] * frame_interval_us`` (``ref`` is updated). ``flag[i]`` is set where the signal
     reaches a threshold or a refractory period ends after ``t0`` (when ``tblock``
     is not empty). A threshold array of one element applies to every pixel.
     """
     n = ref.size
     tol = TOLERANCE
-    fdt = float(dt)
+    fdt = float(frame_interval_us)
     uniform = con.size == 1
     has_leak = leak.size > 0
     has_refr = tblock.size > 0
@@ -282,9 +284,10 @@ def compact(flag, out):  # pragma: no cover
 
 
 @numba.njit(cache=True, nogil=True)
-def crossings(active, prev, signal, ref, con, coff, leak, width, t0, dt,
+def crossings(active, prev, signal, ref, con, coff, leak, width, t0, frame_interval_us,
               scratch_m, scratch_d0, scratch_span, scratch_c, out_off, out_x, out_y, out_p):  # pragma: no cover
-    """Events of the interval ``(t0, t0 + dt]`` at the pixels ``active`` (no refractory period).
+    """Events of the frame interval ``(t0, t0 + dt]``, ``dt = frame_interval_us``, at the
+    pixels ``active`` (no refractory period).
 
     ``active`` lists increasing flat pixel indices (:func:`compact`). ``prev`` and
     ``signal`` are the signal at ``t0`` and ``t0 + dt`` (float32); ``ref`` is the
@@ -300,6 +303,7 @@ def crossings(active, prev, signal, ref, con, coff, leak, width, t0, dt,
     Returns the number of events, or minus the number needed when the output
     buffers are too small (nothing is changed then).
     """
+    dt = frame_interval_us
     n = active.size
     has_leak = leak.size > 0
     uniform = con.size == 1
@@ -349,7 +353,7 @@ def crossings(active, prev, signal, ref, con, coff, leak, width, t0, dt,
 
 @numba.njit(cache=True, nogil=True)
 def crossings_refractory(active, prev, signal, ref, con, coff, leak, tblock, refractory_us, width,
-                         t0, dt, out_off, out_x, out_y, out_p, start, count):  # pragma: no cover
+                         t0, frame_interval_us, out_off, out_x, out_y, out_p, start, count):  # pragma: no cover
     """:func:`crossings` with a refractory period, pixel ``active[start:]`` onwards.
 
     ``tblock`` holds the end of each pixel's refractory period and is updated.
@@ -360,6 +364,7 @@ def crossings_refractory(active, prev, signal, ref, con, coff, leak, tblock, ref
     when the buffers are too small for pixel ``active[stop]`` (nothing of it was
     changed, so the call can resume there with larger buffers).
     """
+    dt = frame_interval_us
     cap = out_off.size
     has_leak = leak.size > 0
     uniform = con.size == 1
@@ -451,12 +456,15 @@ def _gather(order, off, x, y, p, t0, out_t, out_x, out_y, out_p):  # pragma: no 
         out_p[dst] = p[j]
 
 
-def sort_events(off: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray, n: int, t0: int, dt: int):
+def sort_events(off: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray, n: int, t0: int,
+                frame_interval_us: int):
     """Columns ``(t_us, x, y, p)`` of the first ``n`` buffered events, stably sorted by time.
 
-    A counting sort over the ``dt`` possible offsets (O(n + dt)); an argsort when
-    the interval is much longer than there are events.
+    ``off`` are the events' offsets after ``t0``, at most ``dt = frame_interval_us``
+    (the frame interval). A counting sort over the possible offsets (O(n + dt)); an
+    argsort when the interval is much longer than there are events.
     """
+    dt = frame_interval_us
     out = (np.empty(n, np.int64), np.empty(n, np.uint16), np.empty(n, np.uint16), np.empty(n, np.int8))
     if n == 0:
         return out

@@ -137,7 +137,7 @@ class DriveSettings:
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """The car's path, sampled every ``dt`` on its own clock.
+    """The car's path, sampled every ``sample_interval_us`` (:func:`make_trajectory`) on its own clock.
 
     Arrays (N,): ``t_us`` int64, arc length ``s_m``, lateral offset ``d_m``
     (left of the route), camera position ``xy`` (N, 2) in UTM metres, optical-axis
@@ -177,7 +177,7 @@ def _smooth(t_s: np.ndarray, rng: np.random.Generator, periods: tuple[float, ...
 
 
 def make_trajectory(route: Route, spec: TraverseSpec, *, lane_m: float, s_start_m: float, s_end_m: float,
-                    rng: np.random.Generator, dt_us: int = 10_000) -> Trajectory:
+                    rng: np.random.Generator, sample_interval_us: int = 10_000) -> Trajectory:
     """Drive ``route`` from ``s_start_m`` to ``s_end_m`` as ``spec`` says.
 
     Parameters
@@ -192,15 +192,15 @@ def make_trajectory(route: Route, spec: TraverseSpec, *, lane_m: float, s_start_
         Arc lengths where the drive starts and ends.
     rng
         Source of the speed, wander and jitter phases.
-    dt_us
-        Sampling step of the trajectory.
+    sample_interval_us
+        Time between the trajectory's samples (not the rendered frames' interval).
     """
     v_mean = spec.mean_speed_mps
-    n_max = int((s_end_m - s_start_m) / (0.3 * v_mean) / (dt_us * 1e-6)) + 2
-    t_s = np.arange(n_max) * (dt_us * 1e-6)
+    n_max = int((s_end_m - s_start_m) / (0.3 * v_mean) / (sample_interval_us * 1e-6)) + 2
+    t_s = np.arange(n_max) * (sample_interval_us * 1e-6)
     speed = v_mean * (1 + spec.speed_variation * _smooth(t_s, rng, (25.0, 9.0)))
     speed = np.maximum(speed, 0.3 * v_mean)
-    s = s_start_m + np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt_us * 1e-6)])
+    s = s_start_m + np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * sample_interval_us * 1e-6)])
     n = int(np.searchsorted(s, s_end_m)) + 1
     t_s, s = t_s[:n], s[:n]
     d = lane_m + spec.lateral_offset_m + 0.15 * _smooth(t_s, rng, (11.0, 5.0))
