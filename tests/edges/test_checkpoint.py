@@ -23,12 +23,7 @@ from evvpr.inputs import SHIPPED_INPUT, InputSpec
 SMALL = UNetConfig(widths=(4, 8))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture

@@ -46,12 +46,7 @@ IMAGE = InputSpec("event_image", DT_US)  # Ev-ReconNet's event image of t +- DT_
 TINY = UNetConfig(widths=(4, 8))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _scene(t_us: int, seed: int) -> np.ndarray:

@@ -19,14 +19,7 @@ from evvpr.edges.unet import (
 )
 from evvpr.errors import EvvprError
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on a shared 2-core machine, more threads only contend."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.parametrize("height, width", [(260, 346), (180, 240), (480, 640), (1, 1), (37, 53)])

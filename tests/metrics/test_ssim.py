@@ -25,13 +25,7 @@ cv2 = pytest.importorskip("cv2")
 TOL = 1e-4
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on a shared 2-core machine, more threads only contend."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _skimage_ssim(x: np.ndarray, y: np.ndarray, data_range: float) -> float:

@@ -23,13 +23,7 @@ from evvpr.vpr.netvlad import (
     vgg16_backbone,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def vlad_numpy(x: np.ndarray, centroids: np.ndarray, alpha: float) -> np.ndarray:

@@ -4,20 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from evvpr.errors import RegistryError
 from evvpr.events import SensorSize
 from evvpr.registry import Registry
 from evvpr.vpr.registry import DESCRIPTORS, Descriptor, DescriptorSpec, load_descriptor
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_builtins_are_registered():

@@ -23,13 +23,7 @@ from evvpr.vpr.train import (
     triplet_loss,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_triplet_loss_equals_its_definition():
