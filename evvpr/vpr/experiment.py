@@ -207,7 +207,7 @@ def recall_at_1_within(report, database: Traverse, queries: Sequence[Traverse],
     from evvpr.metrics.retrieval import ground_truth, recall_at_n
     from evvpr.vpr.datasets import place_samples
 
-    sampling = SamplingConfig(**report.settings["sampling"])
+    sampling = SamplingConfig.from_dict(report.settings["sampling"])
     db_xy = place_samples(database, sampling).xy
     out: dict[str, dict[str, float]] = {}
     for q in queries:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -58,7 +57,7 @@ def test_recall_at_1_within_scores_the_reports_matches(sets):
     (one,) = found
     n = len(place_samples(one.queries[0], one.sampling).xy)
     right, reversed_ = np.arange(n), np.arange(n)[::-1]
-    report = SimpleNamespace(settings={"sampling": asdict(one.sampling)},
+    report = SimpleNamespace(settings={"sampling": one.sampling.to_dict()},  # as evaluate stores it
                              results={"daytime": {"right": SimpleNamespace(best=right),
                                                   "reversed": SimpleNamespace(best=reversed_)}})
     near = recall_at_1_within(report, one.database, one.queries, radius_m=5.0)
