@@ -23,6 +23,7 @@ import numpy as np
 
 from evvpr.errors import EventFormatError
 from evvpr.events import Events
+from evvpr.io.atomic import atomic_output
 from evvpr.represent import RepresentConfig, window_bounds
 
 __all__ = [
@@ -255,9 +256,8 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     ok, buffer = cv2.imencode(".png", np.ascontiguousarray(image))
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(f".{path.name}.part")
-    tmp.write_bytes(buffer.tobytes())
-    os.replace(tmp, path)
+    with atomic_output(path, overwrite=True) as tmp:
+        tmp.write_bytes(buffer.tobytes())
 
 
 def represent_recording(
@@ -313,7 +313,6 @@ def represent_recording(
     import h5py
 
     from evvpr import __version__
-    from evvpr.io.atomic import atomic_output
     from evvpr.io.h5 import H5Reader
 
     src, dst = Path(src), Path(dst)

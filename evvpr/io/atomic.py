@@ -18,6 +18,13 @@ from evvpr.errors import DestinationExistsError
 __all__ = ["atomic_output", "atomic_folder", "temporary_sibling", "commit", "refuse_existing"]
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it and putting it back)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
 def refuse_existing(path: str | os.PathLike[str], overwrite: bool) -> Path:
     """``path`` as a :class:`Path`; raises :class:`DestinationExistsError` if it exists
     and ``overwrite`` is false, and :class:`FileNotFoundError` if its folder is missing."""
@@ -43,9 +50,7 @@ def commit(tmp: Path, dst: Path, *, overwrite: bool) -> None:
     The file gets the permissions of an ordinary new file (``0o666`` less the umask),
     whatever the writer created it with.
     """
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
+    os.chmod(tmp, 0o666 & ~_umask())
     if overwrite:
         os.replace(tmp, dst)
         return
@@ -98,9 +103,7 @@ def atomic_folder(path: str | os.PathLike[str], *, overwrite: bool = False) -> I
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)
+    os.chmod(tmp, 0o777 & ~_umask())
     if not (dst.exists() or dst.is_symlink()):
         os.replace(tmp, dst)
         return
